@@ -21,6 +21,7 @@ def check_tensor(
     dtypes: Sequence[torch.dtype] | None = None,
     device: torch.device | str | None = None,
     finite: bool = False,
+    minimum: float | None = None,
 ) -> torch.Tensor:
     """Check a tensor argument and return it.
 
@@ -31,6 +32,7 @@ def check_tensor(
         dtypes: allowed dtypes.
         device: the device the tensor must be on.
         finite: require every element to be finite (no NaN or inf).
+        minimum: require every element to be >= minimum (implies ``finite``).
 
     Raises:
         TypeError: not a tensor, or wrong dtype.
@@ -51,8 +53,12 @@ def check_tensor(
             raise ValueError(f"{name} must have shape {want}, got {list(value.shape)}")
     if device is not None and value.device != torch.device(device):
         raise ValueError(f"{name} must be on device {torch.device(device)}, got {value.device}")
-    if finite and value.numel() and not bool(torch.isfinite(value).all()):
-        raise ValueError(f"{name} must be finite (no NaN or inf)")
+    if (finite or minimum is not None) and value.numel() and value.is_floating_point():
+        low, high = (float(v) for v in torch.stack(torch.aminmax(value.detach())).tolist())
+        if not (math.isfinite(low) and math.isfinite(high)):
+            raise ValueError(f"{name} must be finite (no NaN or inf)")
+        if minimum is not None and low < minimum:
+            raise ValueError(f"{name} must be >= {minimum}, got a minimum of {low}")
     return value
 
 
