@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 from warpnerf import _wp
 from warpnerf.ops import compositing
 from warpnerf.ops.compositing import composite, composite_wp
-from warpnerf.twins.composite import composite_padded, packed_to_padded, padded_to_packed
+from warpnerf.packing import packed_to_padded, padded_to_packed
+from warpnerf.twins.composite import composite_padded
 
 # float32 forward: each output is a sum of at most K = 16 products of values in [0, 1] computed
 # in a different order (the kernel sequentially, the twin with cumprod and vectorised sums), so
@@ -50,7 +51,7 @@ def twin(args, background, stop_eps=1e-4, **_):
     color, opacity, depth, weights = composite_padded(
         pad["sigmas"], pad["features"], pad["t_starts"], t_ends, mask, background, stop_eps
     )
-    return color, opacity, depth, padded_to_packed(weights, mask)
+    return color, opacity, depth, padded_to_packed(weights, mask)[0]
 
 
 def background_for(kind, n_rays, n_ch, device, dtype=torch.float32, seed=1):

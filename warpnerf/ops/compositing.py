@@ -32,6 +32,7 @@ from torch.autograd.function import once_differentiable
 
 from warpnerf import _checks, _wp
 from warpnerf.kernels import composite as kernels
+from warpnerf.packing import check_packed
 
 #: With ``num_threads=2``, CPU launches over at least this many rays are split in two halves.
 SPLIT_MIN_RAYS = 1024
@@ -94,44 +95,6 @@ def _launch_over_rays(kernel, n_rays: int, args: Callable, device: str, threads:
     )
     wp.launch(kernel, dim=half, inputs=in0, outputs=out0, device=device, record_tape=False)
     other.result()
-
-
-def check_packed(ray_indices: torch.Tensor, packed_info: torch.Tensor, n_samples: int) -> None:
-    """Check the packed-samples layout (DESIGN.md) and raise ValueError/TypeError naming the part.
-
-    Args:
-        ray_indices: [S] int32, sorted, the ray of each sample.
-        packed_info: [R, 2] int32, (first sample, count) per ray.
-        n_samples: S.
-    """
-    _checks.check_tensor("ray_indices", ray_indices, shape=[n_samples], dtypes=[torch.int32])
-    _checks.check_tensor("packed_info", packed_info, shape=[None, 2], dtypes=[torch.int32])
-    _checks.check_same_device(ray_indices=ray_indices, packed_info=packed_info)
-    first = packed_info[:, 0].long()
-    count = packed_info[:, 1].long()
-    if count.numel() and int(count.min()) < 0:
-        raise ValueError("packed_info[:, 1] (sample counts) must be >= 0")
-    total = int(count.sum()) if count.numel() else 0
-    if total != n_samples:
-        raise ValueError(
-            f"packed_info counts must sum to the number of samples {n_samples}, got {total}"
-        )
-    if not torch.equal(first, torch.cumsum(count, 0) - count):
-        raise ValueError(
-            "packed_info[:, 0] must be the exclusive cumulative sum of the counts "
-            "(each ray's samples contiguous, rays in order)"
-        )
-    if n_samples == 0:
-        return
-    # The segments tile [0, S). If ray_indices is non-decreasing and each non-empty segment
-    # starts and ends with its ray's index, every sample in segment r holds r.
-    rays = torch.nonzero(count > 0).squeeze(1)
-    ends = torch.stack([first[rays], first[rays] + count[rays] - 1])
-    steps_ok = n_samples == 1 or int((ray_indices[1:] - ray_indices[:-1]).min()) >= 0
-    if not (steps_ok and torch.equal(ray_indices[ends].long(), rays.expand(2, -1))):
-        raise ValueError(
-            "ray_indices must be sorted and hold ray r exactly at the samples packed_info gives r"
-        )
 
 
 def _check_inputs(sigmas, features, t_starts, t_ends, ray_indices, packed_info, background):

@@ -12,36 +12,6 @@ from __future__ import annotations
 import torch
 
 
-def packed_to_padded(
-    values: torch.Tensor, packed_info: torch.Tensor, max_count: int | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scatter packed per-sample values into a padded [R, K, ...] tensor.
-
-    Args:
-        values: [S, ...] per-sample values, rays' samples contiguous in ray order.
-        packed_info: [R, 2] int (first sample, count) per ray.
-        max_count: K; defaults to the largest count (at least 1).
-
-    Returns:
-        (padded [R, K, ...] with zeros in the padding, mask [R, K] bool, True for real samples).
-    """
-    first = packed_info[:, 0].long()
-    count = packed_info[:, 1].long()
-    if max_count is None:
-        max_count = max(int(count.max()) if count.numel() else 0, 1)
-    slot = torch.arange(max_count, device=values.device)
-    mask = slot[None, :] < count[:, None]
-    index = (first[:, None] + slot[None, :]).clamp(max=max(values.shape[0] - 1, 0))
-    padded = values.new_zeros((packed_info.shape[0], max_count, *values.shape[1:]))
-    padded[mask] = values[index[mask]]
-    return padded, mask
-
-
-def padded_to_packed(padded: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The inverse of ``packed_to_padded``: [R, K, ...] -> [S, ...] (row-major over the mask)."""
-    return padded[mask]
-
-
 def composite_padded(
     sigmas: torch.Tensor,
     features: torch.Tensor,
