@@ -12,6 +12,9 @@ import threading
 import torch
 import warp as wp
 
+# warpnerf's output is its own: Warp's start-up banner and module-load lines are noise there.
+wp.config.log_level = wp.LOG_WARNING
+
 _init_lock = threading.Lock()
 _initialised = False
 
@@ -23,7 +26,6 @@ def init() -> None:
         return
     with _init_lock:
         if not _initialised:
-            wp.config.quiet = True
             wp.init()
             _initialised = True
 
