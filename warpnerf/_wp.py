@@ -8,15 +8,25 @@ live in one place.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from types import ModuleType
 
 import torch
 import warp as wp
 
 # warpnerf's output is its own: Warp's start-up banner and module-load lines are noise there.
 wp.config.log_level = wp.LOG_WARNING
+# On x86-64 every CPU kernel entry points one static per-module pointer at its own stack frame
+# for tile memory. Two host threads launching kernels of one module race on it; in debug mode
+# that crashes the process (measured: SIGSEGV in the two-lane hash encoding). warpnerf uses no
+# tiles, so keep tile storage static and the kernel entries free of shared writes.
+wp.config.enable_tiles_in_stack_memory = False
 
 _init_lock = threading.Lock()
 _initialised = False
+_loaded: set[tuple[str, str]] = set()
+_workers: dict[int, ThreadPoolExecutor] = {}  # worker pools by size, made on first use
 
 
 def init() -> None:
@@ -71,3 +81,44 @@ def float_type(dtype: torch.dtype):
     if dtype == torch.float64:
         return wp.float64
     raise TypeError(f"expected float32 or float64, got {dtype}")
+
+
+def load_module(module: ModuleType, device: str) -> None:
+    """Compile (or load from the kernel cache) a kernel module once per device.
+
+    Call it before host threads launch kernels of the module, so that they never race to
+    compile it.
+    """
+    init()
+    key = (module.__name__, str(device))
+    if key in _loaded:
+        return
+    with _init_lock:
+        if key not in _loaded:
+            wp.load_module(module, device=device)
+            _loaded.add(key)
+
+
+def run_parallel(tasks: Sequence[Callable[[], None]]) -> None:
+    """Run tasks at once: the first on the calling thread, the others on worker threads.
+
+    A CPU launch releases the GIL, so two tasks that each launch kernels use both cores. Only
+    for tasks that write disjoint outputs (Warp's CPU atomics are not atomic across threads)
+    and never while a ``wp.Tape`` records (the tape is process-global). Load the kernels'
+    module first (``load_module``). Exceptions of any task are re-raised after all finished.
+    """
+    if len(tasks) <= 1:
+        for task in tasks:
+            task()
+        return
+    with _init_lock:
+        size = len(tasks) - 1
+        if size not in _workers:
+            _workers[size] = ThreadPoolExecutor(size, thread_name_prefix="warpnerf")
+        pool = _workers[size]
+    futures = [pool.submit(task) for task in tasks[1:]]
+    try:
+        tasks[0]()
+    finally:
+        for future in futures:
+            future.result()

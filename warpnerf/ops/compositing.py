@@ -21,9 +21,7 @@ allocation and interop ~2 ms) is 7.3 ms forward + backward; the twin (torch, 2 t
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import torch
@@ -36,10 +34,6 @@ from warpnerf.packing import check_packed
 
 #: With ``num_threads=2``, CPU launches over at least this many rays are split in two halves.
 SPLIT_MIN_RAYS = 1024
-
-_POOL: ThreadPoolExecutor | None = None
-_LOADED: set[str] = set()
-_LOCK = threading.Lock()
 
 
 class CompositeResult(NamedTuple):
@@ -66,35 +60,21 @@ def _launch_over_rays(kernel, n_rays: int, args: Callable, device: str, threads:
     ``args(ray_offset, part)`` returns (inputs, outputs) for the block of rays starting at
     ``ray_offset``; ``part`` (0 or 1) lets the caller give a thread private buffers.
     """
-    global _POOL
     if n_rays == 0:
         return
-    if device != "cpu" or threads < 2 or n_rays < SPLIT_MIN_RAYS:
-        inputs, outputs = args(0, 0)
+
+    def launch(offset: int, count: int, part: int) -> None:
+        inputs, outputs = args(offset, part)
         wp.launch(
-            kernel, dim=n_rays, inputs=inputs, outputs=outputs, device=device, record_tape=False
+            kernel, dim=count, inputs=inputs, outputs=outputs, device=device, record_tape=False
         )
+
+    if device != "cpu" or threads < 2 or n_rays < SPLIT_MIN_RAYS:
+        launch(0, n_rays, 0)
         return
-    with _LOCK:
-        if device not in _LOADED:  # compile before any thread launches
-            wp.load_module(kernels, device=device)
-            _LOADED.add(device)
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="warpnerf-composite")
+    _wp.load_module(kernels, device)
     half = n_rays // 2
-    in1, out1 = args(half, 1)
-    in0, out0 = args(0, 0)
-    other = _POOL.submit(
-        wp.launch,
-        kernel,
-        dim=n_rays - half,
-        inputs=in1,
-        outputs=out1,
-        device=device,
-        record_tape=False,
-    )
-    wp.launch(kernel, dim=half, inputs=in0, outputs=out0, device=device, record_tape=False)
-    other.result()
+    _wp.run_parallel([lambda: launch(0, half, 0), lambda: launch(half, n_rays - half, 1)])
 
 
 def _check_inputs(sigmas, features, t_starts, t_ends, ray_indices, packed_info, background):

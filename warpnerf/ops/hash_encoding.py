@@ -21,8 +21,6 @@ CPU. Double backward is not supported (it raises).
 from __future__ import annotations
 
 import math
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -117,26 +115,6 @@ def init_hash_table(
     return table.to(device)
 
 
-_lock = threading.Lock()
-_pool: list[ThreadPoolExecutor] = []  # the one worker thread running lane 1, made on first use
-_loaded: set[str] = set()
-
-
-def _worker() -> ThreadPoolExecutor:
-    with _lock:
-        if not _pool:
-            _pool.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="warpnerf-hashgrid"))
-        return _pool[0]
-
-
-def _load(device: str) -> None:
-    """Compile/load the kernel module before any thread launches from it."""
-    with _lock:
-        if device not in _loaded:
-            wp.load_module(kernels, device=device)
-            _loaded.add(device)
-
-
 def _launch_levels(kernel, config: HashGridConfig, head: list, tail, threaded: bool) -> None:
     """Launch ``kernel`` once per level over all points (``head[0]``, the positions).
 
@@ -152,13 +130,9 @@ def _launch_levels(kernel, config: HashGridConfig, head: list, tail, threaded: b
             args = [*head, level, res, hashed, config.table_size - 1, *tail(k)]
             wp.launch(kernel, dim=pos.shape[0], inputs=args, device=pos.device, record_tape=False)
 
-    _load(str(pos.device))
-    if threaded and config.num_levels > 1:
-        future = _worker().submit(lane, 1)
-        try:
-            lane(0)
-        finally:
-            future.result()
+    _wp.load_module(kernels, str(pos.device))
+    if threaded:
+        _wp.run_parallel([lambda: lane(0), lambda: lane(1)])
     else:
         lane(0)
         lane(1)

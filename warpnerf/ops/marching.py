@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import torch
@@ -36,10 +34,6 @@ UNIT_TOLERANCE = 1e-3
 #: log2 of the cells per side of the coarse blocks empty space is skipped by (two levels).
 COARSE_SHIFT = 2
 DEFAULT_AABB = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
-
-_POOL: ThreadPoolExecutor | None = None
-_LOADED: set[str] = set()
-_LOCK = threading.Lock()
 
 
 class PackedSamples(NamedTuple):
@@ -252,20 +246,17 @@ def _coarse_mask(occupancy: torch.Tensor, shift: int) -> torch.Tensor:
 
 def _launch_split(n: int, device: str, params: list, tail: list) -> None:
     """Launch march_kernel over n rays: interleaved over two threads on a large CPU launch."""
-    global _POOL
     kernel = _march_k.march_kernel
     if device != "cpu" or SPLIT_MIN_RAYS <= 0 or n < SPLIT_MIN_RAYS:
         _launch(kernel, n, [*params, 0, 1, *tail], device)
         return
-    with _LOCK:  # compile before a second thread launches from the module
-        if device not in _LOADED:
-            wp.load_module(_march_k, device=device)
-            _LOADED.add(device)
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="warpnerf-march")
-    other = _POOL.submit(_launch, kernel, n // 2, [*params, 1, 2, *tail], device)
-    _launch(kernel, n - n // 2, [*params, 0, 2, *tail], device)
-    other.result()
+    _wp.load_module(_march_k, device)
+    _wp.run_parallel(
+        [
+            lambda: _launch(kernel, n - n // 2, [*params, 0, 2, *tail], device),
+            lambda: _launch(kernel, n // 2, [*params, 1, 2, *tail], device),
+        ]
+    )
 
 
 def _cells(name: str, cells: torch.Tensor, n_cells: int) -> None:

@@ -16,8 +16,6 @@ and do not require grad.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import torch
 import warp as wp
 
@@ -80,9 +78,7 @@ def _launch_blocks(launch, total: int, threads: int) -> None:
     if len(blocks) == 1:
         launch(*blocks[0])
         return
-    with ThreadPoolExecutor(len(blocks)) as pool:
-        for future in [pool.submit(launch, lo, n) for lo, n in blocks]:
-            future.result()
+    _wp.run_parallel([lambda lo=lo, n=n: launch(lo, n) for lo, n in blocks])
 
 
 def trace_scene_rays(
@@ -143,7 +139,7 @@ def trace_scene_rays(
         _wp.to_wp(albedo.view(-1, 3), dtype=wp.vec3),
     ]
     wp_device = _wp.wp_device(device)
-    wp.load_module(kernels, device=wp_device)
+    _wp.load_module(kernels, wp_device)
 
     def launch(offset: int, count: int) -> None:
         wp.launch(
@@ -233,7 +229,7 @@ def scene_sdf(
     pts = _wp.to_wp(points.reshape(-1, 3), dtype=wp.vec3)
     outs = [_wp.to_wp(distance.view(-1)), _wp.to_wp(albedo.view(-1, 3), dtype=wp.vec3)]
     wp_device = _wp.wp_device(device)
-    wp.load_module(kernels, device=wp_device)
+    _wp.load_module(kernels, wp_device)
 
     def launch(offset: int, count: int) -> None:
         wp.launch(
