@@ -217,7 +217,7 @@ def test_every_scene_is_framed_by_the_evaluation_cameras(device):
 def test_threads_agree_and_bad_input(device):
     scene = CATALOGUE.scene("castle")
     cams = evaluation_cameras(device, resolution=24)
-    one, two = render_scene(scene, cams, threads=1), render_scene(scene, cams, threads=2)
+    one, two = render_scene(scene, cams, num_threads=1), render_scene(scene, cams, num_threads=2)
     for a, b in zip(one, two, strict=True):
         assert torch.equal(a, b)
     with pytest.raises(TypeError, match="cameras"):

@@ -87,7 +87,7 @@ def trace_scene_rays(
     directions: torch.Tensor,
     lights: torch.Tensor,
     *,
-    threads: int = 2,
+    num_threads: int = 2,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sphere trace and shade arbitrary rays, grouped in images that share one light.
 
@@ -95,7 +95,7 @@ def trace_scene_rays(
         scene: the catalogue scene.
         origins, directions: [N, ..., 3] float32 (directions unit length), N images.
         lights: [N, 3] float32 unit vectors towards the light of each image.
-        threads: Python threads (contiguous blocks of rays).
+        num_threads: Python threads (contiguous blocks of rays).
 
     Returns:
         rgb [N, ..., 3] (background where missed), hit [N, ...] in {0, 1},
@@ -120,7 +120,7 @@ def trace_scene_rays(
         device=origins.device,
         finite=True,
     )
-    check_int("threads", threads, low=1, high=64)
+    check_int("num_threads", num_threads, low=1, high=64)
     device = origins.device
     tensors = pack_scene(scene, device)
     parts = _parts_struct(scene, tensors)
@@ -151,7 +151,7 @@ def trace_scene_rays(
             outputs=outs,
         )
 
-    _launch_blocks(launch, total, threads if device.type == "cpu" else 1)
+    _launch_blocks(launch, total, num_threads if device.type == "cpu" else 1)
     return rgb, hit, albedo
 
 
@@ -161,7 +161,7 @@ def render_scene(
     resolution: int | None = None,
     *,
     supersample: int = 2,
-    threads: int = 2,
+    num_threads: int = 2,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Ground-truth images of a catalogue scene (module docstring: what each output holds).
 
@@ -170,7 +170,7 @@ def render_scene(
         cameras: N cameras (their device is where the kernels run).
         resolution: image side in pixels; default ``cameras.resolution``.
         supersample: subsamples per pixel side (the benchmark uses 2).
-        threads: Python threads on the CPU (contiguous blocks of rays).
+        num_threads: Python threads on the CPU (contiguous blocks of rays).
 
     Returns:
         rgb [N, H, W, 3], opacity [N, H, W], albedo [N, H, W, 3]: float32 in [0, 1], H = W =
@@ -183,7 +183,7 @@ def render_scene(
     origins, directions = generate_rays(cameras, res, s)
     lights = cameras.light_directions.float()
     rgb, hit, albedo = trace_scene_rays(
-        scene, origins.float(), directions.float(), lights, threads=threads
+        scene, origins.float(), directions.float(), lights, num_threads=num_threads
     )
     return downsample(rgb, hit, albedo, s)
 
@@ -201,14 +201,14 @@ def downsample(
 
 
 def scene_sdf(
-    scene: Scene, points: torch.Tensor, *, threads: int = 2
+    scene: Scene, points: torch.Tensor, *, num_threads: int = 2
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Signed distance of the scene (min over parts) and the nearest part's albedo.
 
     Args:
         scene: the catalogue scene.
         points: [..., 3] float32 world positions.
-        threads: Python threads on the CPU (contiguous blocks of points).
+        num_threads: Python threads on the CPU (contiguous blocks of points).
 
     Returns:
         distance [...] (negative inside; the ellipsoid's is the usual bound, the other
@@ -217,7 +217,7 @@ def scene_sdf(
     check_tensor("points", points, dtypes=(torch.float32,), finite=True)
     if points.dim() < 1 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape [..., 3], got {list(points.shape)}")
-    check_int("threads", threads, low=1, high=64)
+    check_int("num_threads", num_threads, low=1, high=64)
     device = points.device
     tensors = pack_scene(scene, device)  # kept alive for the launches
     parts = _parts_struct(scene, tensors)
@@ -241,5 +241,5 @@ def scene_sdf(
             outputs=outs,
         )
 
-    _launch_blocks(launch, total, threads if device.type == "cpu" else 1)
+    _launch_blocks(launch, total, num_threads if device.type == "cpu" else 1)
     return distance, albedo
