@@ -22,3 +22,13 @@ DEVICES = _devices()
 def device(request) -> str:
     """Every test that takes `device` runs on the CPU and, where one is present, on CUDA."""
     return request.param
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Run torch single-threaded for the test: on 2 shared cores torch's intra-op threads can wait
+    on each other (measured: a 115k-element isfinite 2 ms on 1 thread, 74 ms on 2 when busy)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -17,15 +17,7 @@ from warpnerf.bench import marching as bench
 from warpnerf.ops import marching as ops
 from warpnerf.twins import march as twin
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Run the torch references single-threaded: on 2 shared cores torch's intra-op threads wait
-    on each other (measured: a 115k-element isfinite 2 ms on 1 thread, 74 ms on 2 when busy)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 AABB = (-1.0, -0.8, -1.2, 1.1, 0.9, 1.0)

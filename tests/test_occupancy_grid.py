@@ -9,15 +9,7 @@ from warpnerf.occupancy_grid import OccupancyGrid
 from warpnerf.ops import marching as ops
 from warpnerf.twins import occupancy as twin
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Run the torch references single-threaded: on 2 shared cores torch's intra-op threads wait
-    on each other (measured: a 115k-element isfinite 2 ms on 1 thread, 74 ms on 2 when busy)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 STEP = 0.01
