@@ -39,6 +39,24 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     catalogue.add_argument("--out", required=True, help="PNG file to write")
     catalogue.add_argument("--resolution", type=int, default=96, help="pixels per view side")
+
+    # listed here for --help; its own parser (warpnerf.prior.train.main) reads its arguments
+    commands.add_parser(
+        "train-prior",
+        help="train the embedded prior from scratch (resumable); --help lists its options",
+    )
+
+    prior = commands.add_parser("prior", help="the diffusion prior")
+    prior_commands = prior.add_subparsers(dest="prior_command", required=True, metavar="ACTION")
+    sample = prior_commands.add_parser("sample", help="DDIM samples of '<prompt>, <view> view'")
+    sample.add_argument("--prompt", required=True, help='a catalogue prompt, e.g. "a frog"')
+    sample.add_argument("--view", required=True, help="front, side, back or top")
+    sample.add_argument("--n", type=int, default=16, help="number of samples")
+    sample.add_argument("--seed", type=int, default=0)
+    sample.add_argument("--out", required=True, help=".npz to write (a PNG grid beside it)")
+    sample.add_argument("--guidance", type=float, help="CFG scale (default: the prior's)")
+    sample.add_argument("--steps", type=int, default=50, help="DDIM steps")
+    sample.add_argument("--prior", help="prior folder (default: the embedded prior)")
     return parser
 
 
@@ -55,11 +73,31 @@ def _run(args: argparse.Namespace) -> int:
         write_catalogue_png(args.out, resolution=args.resolution)
         print(f"wrote {args.out}")
         return 0
+    if args.command == "prior" and args.prior_command == "sample":
+        from warpnerf.prior.sample import sample_command
+
+        written = sample_command(
+            args.prompt,
+            args.view,
+            args.n,
+            args.seed,
+            args.out,
+            guidance=args.guidance,
+            steps=args.steps,
+            prior_path=args.prior,
+        )
+        print(f"wrote {written['npz']} and {written['png']}")
+        return 0
     raise UsageError(f"unknown command {args.command}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `warpnerf` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["train-prior"]:
+        from warpnerf.prior.train import main as train_main
+
+        return train_main(argv[1:])
     args = _build_parser().parse_args(argv)
     try:
         return _run(args)
