@@ -128,3 +128,43 @@ def analytic_normals(
 ) -> torch.Tensor:
     """Unit normals [M, 3] = -grad/|grad| with autograd position gradients (detached)."""
     return normals_from_gradient(analytic_gradient(sigma_fn, points), eps=eps)
+
+
+def forward_difference_gradient(
+    sigma_fn: SigmaFn, points: torch.Tensor, sigma: torch.Tensor, *, step: float = 1e-3
+) -> torch.Tensor:
+    """grad(sigma) [M, 3] by forward differences (sigma(x + h e_k) - sigma(x)) / h.
+
+    Half the cost of central differences when sigma(x) is already known (a renderer has it):
+    3 evaluations per point in ONE call of ``sigma_fn`` on [3M, 3] points. First-order
+    accurate (bias O(h) instead of O(h^2)), which is plenty for shading.
+
+    Args:
+        sigma_fn: densities of points [3M, 3] -> [3M]; called once.
+        points: [M, 3] float32/float64, finite.
+        sigma: [M] the densities at ``points`` (differentiable; its graph is kept).
+        step: h > 0, in the units of ``points``.
+
+    Returns:
+        [M, 3], differentiable through sigma_fn and ``sigma``, first order only.
+    """
+    _check_points(points)
+    _checks.check_tensor("sigma", sigma, shape=[points.shape[0]], dtypes=_checks.FLOATS)
+    h = _checks.check_float("step", step, positive=True)
+    offsets = h * torch.eye(3, dtype=points.dtype, device=points.device)
+    shifted = (points[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
+    ahead = _call(sigma_fn, shifted).reshape(3, -1)
+    return ((ahead - sigma[None, :]) / h).transpose(0, 1)
+
+
+def forward_difference_normals(
+    sigma_fn: SigmaFn,
+    points: torch.Tensor,
+    sigma: torch.Tensor,
+    *,
+    step: float = 1e-3,
+    eps: float = 1e-12,
+) -> torch.Tensor:
+    """Unit normals [M, 3] = -grad/|grad| with forward differences (differentiable)."""
+    grad = forward_difference_gradient(sigma_fn, points, sigma, step=step)
+    return normals_from_gradient(grad, eps=eps)

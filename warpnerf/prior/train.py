@@ -572,8 +572,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", type=Path, help="dataset folder to share between runs")
     parser.add_argument("--vae-steps", type=int, help="fix the VAE steps (default: planned)")
     parser.add_argument("--unet-steps", type=int, help="fix the UNet steps (default: planned)")
+    parser.add_argument("--threads", type=int, help="torch threads (default 2, both cores)")
     args = parser.parse_args(argv)
-    steps = {k: getattr(args, k) for k in ("vae_steps", "unet_steps") if getattr(args, k)}
+    keys = ("vae_steps", "unet_steps", "threads")
+    steps = {k: getattr(args, k) for k in keys if getattr(args, k)}
+    if args.threads is not None and args.threads < 1:
+        print(f"train-prior: error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
     try:
         record = train_prior(
             args.out,

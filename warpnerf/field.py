@@ -1,0 +1,167 @@
+"""The hash-grid NeRF field of generation: density plus an albedo head or a latent head.
+
+A point x in the scene box (world units, default [-1, 1]^3) is mapped to the unit cube, encoded
+by the multiresolution hash grid (Warp kernels, ``warpnerf.ops.hash_encoding``) and fed to one
+small MLP whose first output is the density pre-activation and whose other outputs are the head:
+
+- ``density = trunc_exp(raw + blob(x))``: ``trunc_exp`` is exp in the forward pass with its
+  gradient clamped at exp(15) (Instant-NGP / torch-ngp), and ``blob(x) = blob_density *
+  (1 - |x| / blob_radius)`` is the density blob of DreamFusion in Magic3D's linear form: it
+  starts every run with a ball of radius ``blob_radius`` at the centre so that the first SDS
+  steps see an object, and makes the empty space around it nearly transparent (at |x| = 0.85
+  with the defaults the density is ~exp(-7)) rather than a haze of density exp(0) = 1 that an
+  exp-activated field starts with. It stays in the field for the whole run, as in the
+  reference implementations; ``blob_density = 0`` removes it.
+- ``head = "albedo"``: 3 channels through a sigmoid (DreamFusion, the RGB head);
+  ``head = "latent"``: ``latent_channels`` raw channels (Latent-NeRF renders the prior's latents
+  directly; they are unbounded).
+
+The MLP runs in bfloat16 under CPU autocast when ``bf16`` is set (this CPU's AMX units make it
+~4x cheaper than fp32, ``shared/notes/cpu-performance.md``); its outputs are float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from warpnerf import _checks
+from warpnerf.ops.hash_encoding import HashEncoding, HashGridConfig
+
+HEADS = ("albedo", "latent")
+
+
+class _TruncExp(torch.autograd.Function):
+    """exp(x) with the backward's exp clamped at x = 15 (keeps early gradients finite)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        return torch.exp(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return grad * torch.exp(x.clamp(max=15.0))
+
+
+def trunc_exp(x: torch.Tensor) -> torch.Tensor:
+    """exp with a clamped gradient (see ``_TruncExp``)."""
+    return _TruncExp.apply(x)
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """Hyper-parameters of ``NeRFField`` (all validated on construction)."""
+
+    encoding: HashGridConfig = field(
+        default_factory=lambda: HashGridConfig(
+            num_levels=12, log2_hashmap_size=16, base_resolution=16, max_resolution=512
+        )
+    )
+    """The hash grid. A 64x64 generated object needs no 2048^3 level: finest 512."""
+    head: str = "albedo"
+    """``albedo`` (3 sigmoid channels) or ``latent`` (``latent_channels`` raw channels)."""
+    latent_channels: int = 4
+    """Channels of the latent head (the prior's ``latent_channels``)."""
+    hidden: int = 64
+    """Width of the MLP's hidden layers."""
+    layers: int = 2
+    """Hidden layers of the MLP (>= 1)."""
+    blob_density: float = 10.0
+    """Blob offset of the density pre-activation at the centre (0: no blob)."""
+    blob_radius: float = 0.5
+    """Radius where the blob's offset crosses zero, world units (> 0)."""
+    aabb: tuple[float, ...] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
+    """The scene box mapped to the encoding's unit cube."""
+    bf16: bool = True
+    """Run the MLP in bfloat16 autocast (CPU AMX); its outputs are float32."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.encoding, HashGridConfig):
+            raise TypeError(f"encoding must be a HashGridConfig, got {type(self.encoding)}")
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        _checks.check_int("latent_channels", self.latent_channels, low=1, high=64)
+        _checks.check_int("hidden", self.hidden, low=1, high=4096)
+        _checks.check_int("layers", self.layers, low=1, high=16)
+        _checks.check_float("blob_density", self.blob_density, low=0.0)
+        _checks.check_float("blob_radius", self.blob_radius, positive=True)
+        if len(self.aabb) != 6 or any(self.aabb[i] >= self.aabb[i + 3] for i in range(3)):
+            raise ValueError(f"aabb must be (x0, y0, z0, x1, y1, z1) with x0 < x1, got {self.aabb}")
+
+    @property
+    def out_channels(self) -> int:
+        """Channels of the head: 3 for albedo, ``latent_channels`` for latent."""
+        return 3 if self.head == "albedo" else self.latent_channels
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> FieldConfig:
+        data = dict(data)
+        data["encoding"] = HashGridConfig(**data["encoding"])
+        data["aabb"] = tuple(data["aabb"])
+        return cls(**data)
+
+
+class NeRFField(nn.Module):
+    """Hash grid + MLP: ``density(x)`` and ``forward(x) -> (density, head)`` (module docstring).
+
+    Args:
+        config: the field's hyper-parameters.
+        generator: randomness of the table's initialisation (the MLP uses torch's default
+            initialisation under the global seed; seed it for reproducibility).
+    """
+
+    def __init__(self, config: FieldConfig | None = None, generator: torch.Generator | None = None):
+        super().__init__()
+        self.config = config if config is not None else FieldConfig()
+        cfg = self.config
+        self.encoding = HashEncoding(cfg.encoding, generator)
+        dims = [cfg.encoding.output_dim] + [cfg.hidden] * cfg.layers
+        layers: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:], strict=True):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        layers.append(nn.Linear(dims[-1], 1 + cfg.out_channels))
+        self.mlp = nn.Sequential(*layers)
+        box = torch.tensor(cfg.aabb, dtype=torch.float32)
+        self.register_buffer("box_min", box[:3].clone(), persistent=False)
+        self.register_buffer("box_size", (box[3:] - box[:3]).clone(), persistent=False)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def blob(self, points: torch.Tensor) -> torch.Tensor:
+        """[M] the density blob's pre-activation offset at world points [M, 3]."""
+        cfg = self.config
+        if cfg.blob_density == 0.0:
+            return torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
+        r = torch.linalg.vector_norm(points, dim=-1)
+        return cfg.blob_density * (1.0 - r / cfg.blob_radius)
+
+    def _raw(self, points: torch.Tensor) -> torch.Tensor:
+        _checks.check_tensor("points", points, shape=[None, 3], dtypes=[torch.float32])
+        unit = (points - self.box_min) / self.box_size
+        features = self.encoding(unit.contiguous())
+        if self.config.bf16 and features.device.type == "cpu":
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return self.mlp(features).float()
+        return self.mlp(features)
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """World points [M, 3] float32 -> (density [M] >= 0, head [M, out_channels])."""
+        raw = self._raw(points)
+        density = trunc_exp(raw[:, 0] + self.blob(points))
+        head = raw[:, 1:]
+        if self.config.head == "albedo":
+            head = torch.sigmoid(head)
+        return density, head
+
+    def density(self, points: torch.Tensor) -> torch.Tensor:
+        """World points [M, 3] -> density [M] (the ``sigma_fn`` of grids, normals, export)."""
+        raw = self._raw(points)
+        return trunc_exp(raw[:, 0] + self.blob(points))

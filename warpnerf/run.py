@@ -1,0 +1,176 @@
+"""A generation run as a folder: create or resume it, train with progress, write its outputs.
+
+``generate(config, out)`` refuses an existing non-empty folder unless ``resume`` (continue from
+its checkpoint, with the folder's own config) or ``overwrite`` (start again; the old contents
+are removed only once the new run's arguments and prompt have been checked). Every check runs
+before anything is written. The loop writes ``metrics.jsonl`` and an atomic checkpoint every
+``checkpoint_every`` steps; on resume, metric lines past the checkpoint's step are dropped so the
+record matches the state. At the end: ``checkpoint.pt``, ``turntable.gif``, ``mesh.ply`` and
+``summary.json`` (wall time, s/step, peak RSS, parameters, and the benchmark's metrics when the
+prompt is in the catalogue).
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import shutil
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from warpnerf import outputs
+from warpnerf.prior.interface import load_prior
+from warpnerf.trainer import GenerateConfig, Trainer, atomic_write_text, load_checkpoint
+
+CONFIG, CHECKPOINT, METRICS, SUMMARY = (
+    "config.json",
+    "checkpoint.pt",
+    "metrics.jsonl",
+    "summary.json",
+)
+
+
+class RunError(ValueError):
+    """A run folder that cannot be used as asked (message names the folder and the fix)."""
+
+
+def read_config(folder: Path) -> GenerateConfig:
+    path = Path(folder) / CONFIG
+    if not path.exists():
+        raise FileNotFoundError(f"{folder} is not a run folder: no {CONFIG}")
+    try:
+        return GenerateConfig.from_dict(json.loads(path.read_text()))
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise RunError(f"{path} is malformed: {err}") from None
+
+
+def _check_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    if resume and overwrite:
+        raise RunError("choose one of resume and overwrite")
+    if resume:
+        if not (out / CONFIG).exists():
+            raise RunError(f"cannot resume {out}: it holds no {CONFIG}")
+        return
+    if out.exists() and not out.is_dir():
+        raise RunError(f"out {out} exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise RunError(f"{out} exists and is not empty: pass --resume or --overwrite")
+
+
+def _load_metrics(path: Path, up_to: int) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r["step"] <= up_to]
+
+
+def prepare(config: GenerateConfig | None, out: Path, *, resume=False, overwrite=False, prior=None):
+    """Check everything and build the trainer; returns (trainer, metrics so far). Writes nothing.
+
+    With ``resume`` the folder's config is used (``config`` must be None or equal to it) and the
+    checkpoint, if any, is loaded.
+    """
+    out = Path(out)
+    _check_folder(out, resume, overwrite)
+    if resume:
+        stored = read_config(out)
+        if config is not None and config.to_dict() != stored.to_dict():
+            raise RunError(f"{out} was started with another config: resume without changing it")
+        config = stored
+    if config is None:
+        raise RunError("config is required for a new run")
+    prior = prior if prior is not None else load_prior(config.prior)
+    trainer = Trainer(config, prior)
+    metrics: list[dict] = []
+    if resume and (out / CHECKPOINT).exists():
+        trainer.load_state_dict(load_checkpoint(out / CHECKPOINT))
+        metrics = _load_metrics(out / METRICS, trainer.step)
+    return trainer, metrics
+
+
+def _start_folder(out: Path, trainer: Trainer, resume: bool, metrics: list[dict]) -> None:
+    if not resume and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        atomic_write_text(out / CONFIG, json.dumps(trainer.config.to_dict(), indent=2) + "\n")
+    atomic_write_text(out / METRICS, "".join(json.dumps(r) + "\n" for r in metrics))
+
+
+def train(trainer: Trainer, out: Path, metrics: list[dict], *, progress=True, stop_after=None):
+    """Run the remaining steps, logging and checkpointing; ``stop_after`` (tests) stops after
+    that many steps of this call as if killed, without a final checkpoint. Returns step times."""
+    cfg = trainer.config
+    times: list[float] = []
+    bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not progress, desc=cfg.method)
+    with open(out / METRICS, "a") as log:
+        while trainer.step < cfg.steps:
+            start = time.perf_counter()
+            record = trainer.train_step()
+            times.append(time.perf_counter() - start)
+            record["s_per_step"] = times[-1]
+            bar.update(1)
+            if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                bar.set_postfix(
+                    loss=f"{record['loss']:.3g}",
+                    t_max=f"{record['t_max']:.2f}",
+                    s_step=f"{statistics.median(times[-20:]):.3f}",
+                )
+            if stop_after is not None and len(times) >= stop_after:
+                bar.close()
+                return times
+            if trainer.step % cfg.checkpoint_every == 0:
+                trainer.save(out / CHECKPOINT)
+    bar.close()
+    trainer.save(out / CHECKPOINT)
+    return times
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def generate(
+    config: GenerateConfig | None,
+    out: Path,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    prior=None,
+    stop_after: int | None = None,
+    artifacts: bool = True,
+) -> dict | None:
+    """Create (or resume) the run folder ``out`` and train it to the end (module docstring).
+
+    Returns the summary dict (None when ``stop_after`` stopped it early).
+    """
+    out = Path(out)
+    trainer, metrics = prepare(config, out, resume=resume, overwrite=overwrite, prior=prior)
+    _start_folder(out, trainer, resume, metrics)
+    start = time.perf_counter()
+    times = train(trainer, out, metrics, progress=progress, stop_after=stop_after)
+    if stop_after is not None and trainer.step < trainer.config.steps:
+        return None
+    wall = time.perf_counter() - start
+    summary = {
+        "prompt": trainer.config.prompt,
+        "method": trainer.config.method,
+        "steps": trainer.step,
+        "wall_time_s": round(wall, 2),
+        "s_per_step_median": statistics.median(times[5:] or times) if times else None,
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "parameters": trainer.field.num_parameters(),
+        "torch_threads": torch.get_num_threads(),
+    }
+    if artifacts:
+        outputs.write_artifacts(trainer, out, progress=progress)
+        summary.update(outputs.evaluate_trainer(trainer))
+    atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,300 @@
+"""Score-distillation training of one prompt: the run, its steps, its checkpoint, its resume.
+
+A run is a folder (DESIGN.md): ``config.json`` (a ``GenerateConfig``, everything that makes the
+run), ``checkpoint.pt`` (field, occupancy grid, optimizer, the run's random generator, step;
+written atomically every ``checkpoint_every`` steps and at the end), ``metrics.jsonl`` (one line
+per logged step). All randomness of a step (cameras, shading, light, t, noise, grid jitter) comes
+from the one ``torch.Generator`` saved in the checkpoint, and every kernel is deterministic, so
+a run resumed from its checkpoint continues exactly as the uninterrupted run would.
+
+One step: B cameras from the benchmark's training distribution, a shading (``methods``), the
+method's latents (DreamFusion: render RGB + VAE encode; Latent-NeRF: render latents), t from
+``[t_min, t_max(step)]``, the SDS gradient with classifier-free guidance, the detached-target
+loss (divided by B) plus the regularisers, one Adam step, and an occupancy-grid update.
+Regularisers (weights in the config, 0 = off): ``opacity`` DreamFusion's sparsity
+``mean(sqrt(opacity^2 + 0.01))``, ``entropy`` the binary entropy of the per-ray opacity (pushes
+rays to empty or solid, against density haze), ``orientation`` DreamFusion's penalty on normals
+that face away from the camera (shaded steps only).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, replace
+from dataclasses import field as dc_field
+from pathlib import Path
+
+import torch
+
+from warpnerf import _checks, methods, sds
+from warpnerf.cameras import sample_training_cameras
+from warpnerf.field import FieldConfig, NeRFField
+from warpnerf.occupancy_grid import OccupancyGrid
+from warpnerf.renderer import RenderConfig
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Everything that determines a generation run (stored as ``config.json``)."""
+
+    prompt: str
+    """The text prompt (without a view word; the view word is appended per camera)."""
+    method: str = "dreamfusion"
+    """``dreamfusion`` (RGB head + VAE) or ``latent-nerf`` (latent head)."""
+    steps: int = 1200
+    """Optimizer steps."""
+    seed: int = 0
+    """Seed of the run's generator and of the field's initialisation."""
+    prior: str | None = None
+    """A diffusers prior folder; None is the embedded prior."""
+    guidance_scale: float = 10.0
+    """Classifier-free guidance scale of SDS (the probe: 10 beat 30)."""
+    t_min: float = 0.02
+    """Lowest t as a fraction of the prior's timesteps."""
+    t_schedule: str = "constant"
+    """Max-t schedule (``sds.parse_t_schedule``): constant, constant:V, linear:END, ..."""
+    weighting: str = "sds"
+    """w(t): one of ``sds.WEIGHTINGS``."""
+    batch: int = 2
+    """Cameras per step."""
+    resolution: int = 64
+    """DreamFusion render side (upsampled to the prior's image size when lower)."""
+    lr: float = 1e-2
+    """Adam learning rate of the hash table."""
+    lr_mlp: float = 1e-3
+    """Adam learning rate of the MLP."""
+    lambda_opacity: float = 0.0
+    """Weight of the opacity sparsity regulariser."""
+    lambda_entropy: float = 1e-2
+    """Weight of the opacity entropy regulariser."""
+    lambda_orientation: float = 1e-2
+    """Weight of the orientation regulariser (shaded steps)."""
+    grid_resolution: int = 64
+    """Occupancy-grid cells per axis."""
+    grid_warmup: int = 256
+    """Steps during which grid updates evaluate every cell."""
+    grid_every: int = 16
+    """Steps between occupancy-grid updates."""
+    checkpoint_every: int = 100
+    """Steps between checkpoints (a kill loses at most this many)."""
+    log_every: int = 10
+    """Steps between lines of metrics.jsonl."""
+    field: FieldConfig = dc_field(default_factory=FieldConfig)
+    render: RenderConfig = dc_field(default_factory=RenderConfig)
+    shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.prompt, str) or not self.prompt.strip():
+            raise ValueError(f"prompt must be a non-empty string, got {self.prompt!r}")
+        if self.method not in methods.METHODS:
+            raise ValueError(f"method must be one of {methods.METHODS}, got {self.method!r}")
+        _checks.check_int("steps", self.steps, low=1)
+        _checks.check_int("seed", self.seed, low=0)
+        _checks.check_float("guidance_scale", self.guidance_scale, low=0.0)
+        sds.timestep_bounds(self.t_min, 0.98 if self.t_min <= 0.98 else 1.0, 1000)
+        sds.parse_t_schedule(self.t_schedule)
+        if self.weighting not in sds.WEIGHTINGS:
+            raise ValueError(
+                f"weighting must be one of {tuple(sds.WEIGHTINGS)}, got {self.weighting!r}"
+            )
+        _checks.check_int("batch", self.batch, low=1, high=64)
+        _checks.check_int("resolution", self.resolution, low=4, high=512)
+        for name in ("lr", "lr_mlp"):
+            _checks.check_float(name, getattr(self, name), positive=True)
+        for name in ("lambda_opacity", "lambda_entropy", "lambda_orientation"):
+            _checks.check_float(name, getattr(self, name), low=0.0)
+        _checks.check_int("grid_resolution", self.grid_resolution, low=8, high=512)
+        _checks.check_int("grid_warmup", self.grid_warmup, low=0)
+        _checks.check_int("grid_every", self.grid_every, low=1)
+        _checks.check_int("checkpoint_every", self.checkpoint_every, low=1)
+        _checks.check_int("log_every", self.log_every, low=1)
+        head = "albedo" if self.method == "dreamfusion" else "latent"
+        if self.field.head != head:
+            object.__setattr__(self, "field", replace(self.field, head=head))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> GenerateConfig:
+        data = dict(data)
+        data["field"] = FieldConfig.from_dict(data["field"])
+        data["render"] = RenderConfig(**data["render"])
+        data["shading"] = methods.ShadingConfig(**data["shading"])
+        return cls(**data)
+
+
+def atomic_save(obj, path: Path) -> None:
+    """torch.save to a temp file in the same folder, then rename over ``path``."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """The state of one run and its step (module docstring).
+
+    Args:
+        config: the run's configuration.
+        prior: a loaded prior (``warpnerf.prior.load_prior``); its vocabulary is checked here.
+    """
+
+    def __init__(self, config: GenerateConfig, prior) -> None:
+        self.config, self.prior = config, prior
+        cfg = config
+        self.schedule = sds.parse_t_schedule(cfg.t_schedule)
+        self.weighting = sds.WEIGHTINGS[cfg.weighting]
+        self._embeddings: dict[str, torch.Tensor] = {}
+        self.embedding("front")  # a prompt the prior cannot know fails here, before any work
+        if cfg.method == "latent-nerf" and cfg.field.latent_channels != prior.latent_channels:
+            fixed = replace(cfg.field, latent_channels=prior.latent_channels)
+            self.config = cfg = replace(cfg, field=fixed)
+        torch.manual_seed(cfg.seed)
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.field = NeRFField(cfg.field, self.generator)
+        self.grid = OccupancyGrid(
+            cfg.grid_resolution,
+            cfg.field.aabb,
+            warmup_steps=cfg.grid_warmup,
+            evaluate_every=cfg.grid_every,
+        )
+        params = [
+            {"params": [self.field.encoding.table], "lr": cfg.lr},
+            {"params": list(self.field.mlp.parameters()), "lr": cfg.lr_mlp},
+        ]
+        self.optimizer = torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15)
+        if cfg.method == "dreamfusion":
+            self.background = torch.ones(3)
+        else:
+            self.background = methods.white_latent(prior)
+        self.step = 0
+
+    def embedding(self, word: str) -> torch.Tensor:
+        """[1, L, D] text embedding of "<prompt>, <word> view" (cached per view word)."""
+        if word not in self._embeddings:
+            text = f"{self.config.prompt}, {word} view"
+            with torch.no_grad():
+                self._embeddings[word] = self.prior.encode_text([text]).float()
+        return self._embeddings[word]
+
+    def latents(self, cameras, shading: str, lights):
+        """The method's latents [B, C, h, w] (with gradient) and its render."""
+        cfg = self.config
+        if cfg.method == "dreamfusion":
+            return methods.dreamfusion_latents(
+                self.field,
+                self.grid,
+                cameras,
+                self.prior,
+                resolution=cfg.resolution,
+                shading=shading,
+                light_dirs=lights,
+                background=self.background,
+                render=cfg.render,
+            )
+        return methods.latent_nerf_latents(
+            self.field,
+            self.grid,
+            cameras,
+            self.prior,
+            background=self.background,
+            render=cfg.render,
+        )
+
+    def train_step(self) -> dict:
+        """One optimizer step; returns its log record."""
+        cfg, gen, step = self.config, self.generator, self.step
+        cameras = sample_training_cameras(cfg.batch, gen, resolution=cfg.resolution)
+        shading = methods.choose_shading(step, cfg.steps, cfg.shading, gen)
+        lights = None
+        if shading != "albedo":
+            lights = methods.jittered_lights(cameras, cfg.shading.light_jitter, gen)
+        latents, out = self.latents(cameras, shading, lights)
+        words = cameras.view_words()
+        text = torch.cat([self.embedding(w) for w in words])
+        t_max = self.schedule.t_max(step, cfg.steps)
+        t = sds.sample_timesteps(
+            cfg.batch,
+            cfg.t_min,
+            max(t_max, cfg.t_min),
+            self.prior.num_train_timesteps,
+            gen,
+            device=self.prior.device,
+        )
+        result = sds.sds_gradient(
+            self.prior, latents, text, t, cfg.guidance_scale, self.weighting, generator=gen
+        )
+        loss_sds = sds.sds_loss(latents, result.grad) / cfg.batch
+        opacity = out.opacity.clamp(1e-5, 1.0 - 1e-5)
+        loss = loss_sds
+        if cfg.lambda_opacity:
+            loss = loss + cfg.lambda_opacity * (out.opacity**2 + 0.01).sqrt().mean()
+        if cfg.lambda_entropy:
+            entropy = -(opacity * opacity.log() + (1 - opacity) * (1 - opacity).log()).mean()
+            loss = loss + cfg.lambda_entropy * entropy
+        if cfg.lambda_orientation and out.orientation is not None:
+            loss = loss + cfg.lambda_orientation * out.orientation
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.grid.update(step, self.field.density, cfg.render.step_size, gen)
+        self.step += 1
+        self.schedule.observe(step, occupied=self.grid.occupied_fraction)
+        return {
+            "step": self.step,
+            "loss": float(loss),
+            "loss_sds": float(loss_sds),
+            "grad_norm": float(result.grad.norm() / math.sqrt(cfg.batch)),
+            "t": t.tolist(),
+            "t_max": t_max,
+            "shading": shading,
+            "view": words,
+            "opacity": float(out.opacity.mean()),
+            "samples": out.n_samples,
+            "occupied": self.grid.occupied_fraction,
+        }
+
+    # ---------------------------------------------------------------- checkpoints
+
+    def state_dict(self) -> dict:
+        return {
+            "step": self.step,
+            "field": self.field.state_dict(),
+            "grid": self.grid.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "schedule": self.schedule.to_config(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.step = int(state["step"])
+        self.field.load_state_dict(state["field"])
+        self.grid.load_state_dict(state["grid"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.schedule = sds.schedule_from_config(state["schedule"])
+
+    def save(self, path: Path) -> None:
+        atomic_save(self.state_dict(), path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """The checkpoint's dict, or ValueError naming the file when it cannot be read."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # a truncated or foreign file
+        raise ValueError(f"cannot read checkpoint {path}: {err}") from None
+
+
+def timer() -> float:
+    return time.perf_counter()
