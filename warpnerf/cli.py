@@ -14,8 +14,17 @@ class UsageError(Exception):
     """An error in what the user asked for: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``warpnerf <command>: error: ...``), exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from warpnerf import cli_runs
+
+    parser = _Parser(
         prog="warpnerf",
         description="Text-to-3D by score distillation on Warp kernels that run on the CPU.",
     )
@@ -57,10 +66,16 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--guidance", type=float, help="CFG scale (default: the prior's)")
     sample.add_argument("--steps", type=int, default=50, help="DDIM steps")
     sample.add_argument("--prior", help="prior folder (default: the embedded prior)")
+    cli_runs.add_parsers(commands)
     return parser
 
 
 def _run(args: argparse.Namespace) -> int:
+    from warpnerf import cli_runs
+
+    code = cli_runs.run(args)
+    if code is not None:
+        return code
     if args.command == "bench" and args.target == "kernels":
         from warpnerf.bench.kernels import main as bench_kernels
 
@@ -98,7 +113,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from warpnerf.prior.train import main as train_main
 
         return train_main(argv[1:])
-    args = _build_parser().parse_args(argv)
+    try:
+        args = _build_parser().parse_args(argv)
+    except SystemExit as exit_:  # --help (0) or a usage error (2), already printed
+        return int(exit_.code or 0)
     try:
         return _run(args)
     except (UsageError, ValueError, TypeError, FileNotFoundError) as err:

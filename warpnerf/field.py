@@ -4,13 +4,16 @@ A point x in the scene box (world units, default [-1, 1]^3) is mapped to the uni
 by the multiresolution hash grid (Warp kernels, ``warpnerf.ops.hash_encoding``) and fed to one
 small MLP whose first output is the density pre-activation and whose other outputs are the head:
 
-- ``density = trunc_exp(raw + blob(x))``: ``trunc_exp`` is exp in the forward pass with its
-  gradient clamped at exp(15) (Instant-NGP / torch-ngp), and ``blob(x) = blob_density *
+- ``density = activation(raw + blob(x))``. The activation is ``softplus`` by default
+  (threestudio's choice with this blob): its gradient is bounded, so SDS can carve the blob
+  into a shape within a few hundred steps; ``trunc_exp`` (exp with the gradient clamped at
+  exp(15), Instant-NGP / torch-ngp) is there too, but with it the blob's centre starts at
+  density e^10 and barely moves. ``blob(x) = blob_density *
   (1 - |x| / blob_radius)`` is the density blob of DreamFusion in Magic3D's linear form: it
   starts every run with a ball of radius ``blob_radius`` at the centre so that the first SDS
   steps see an object, and makes the empty space around it nearly transparent (at |x| = 0.85
-  with the defaults the density is ~exp(-7)) rather than a haze of density exp(0) = 1 that an
-  exp-activated field starts with. It stays in the field for the whole run, as in the
+  with the defaults the density is ~softplus(-7) = 1e-3) rather than the haze of density
+  ~1 that a field with no bias starts with. It stays in the field for the whole run, as in the
   reference implementations; ``blob_density = 0`` removes it.
 - ``head = "albedo"``: 3 channels through a sigmoid (DreamFusion, the RGB head);
   ``head = "latent"``: ``latent_channels`` raw channels (Latent-NeRF renders the prior's latents
@@ -31,6 +34,7 @@ from warpnerf import _checks
 from warpnerf.ops.hash_encoding import HashEncoding, HashGridConfig
 
 HEADS = ("albedo", "latent")
+DENSITY_ACTIVATIONS = ("softplus", "trunc_exp")
 
 
 class _TruncExp(torch.autograd.Function):
@@ -70,6 +74,8 @@ class FieldConfig:
     """Width of the MLP's hidden layers."""
     layers: int = 2
     """Hidden layers of the MLP (>= 1)."""
+    density_activation: str = "softplus"
+    """``softplus`` or ``trunc_exp`` (module docstring)."""
     blob_density: float = 10.0
     """Blob offset of the density pre-activation at the centre (0: no blob)."""
     blob_radius: float = 0.5
@@ -84,6 +90,11 @@ class FieldConfig:
             raise TypeError(f"encoding must be a HashGridConfig, got {type(self.encoding)}")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        if self.density_activation not in DENSITY_ACTIVATIONS:
+            raise ValueError(
+                f"density_activation must be one of {DENSITY_ACTIVATIONS}, "
+                f"got {self.density_activation!r}"
+            )
         _checks.check_int("latent_channels", self.latent_channels, low=1, high=64)
         _checks.check_int("hidden", self.hidden, low=1, high=4096)
         _checks.check_int("layers", self.layers, low=1, high=16)
@@ -155,7 +166,7 @@ class NeRFField(nn.Module):
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World points [M, 3] float32 -> (density [M] >= 0, head [M, out_channels])."""
         raw = self._raw(points)
-        density = trunc_exp(raw[:, 0] + self.blob(points))
+        density = self._activate(raw[:, 0] + self.blob(points))
         head = raw[:, 1:]
         if self.config.head == "albedo":
             head = torch.sigmoid(head)
@@ -164,4 +175,9 @@ class NeRFField(nn.Module):
     def density(self, points: torch.Tensor) -> torch.Tensor:
         """World points [M, 3] -> density [M] (the ``sigma_fn`` of grids, normals, export)."""
         raw = self._raw(points)
-        return trunc_exp(raw[:, 0] + self.blob(points))
+        return self._activate(raw[:, 0] + self.blob(points))
+
+    def _activate(self, x: torch.Tensor) -> torch.Tensor:
+        if self.config.density_activation == "softplus":
+            return torch.nn.functional.softplus(x)
+        return trunc_exp(x)

@@ -88,12 +88,14 @@ def write_turntable(trainer, path: Path, frames: int = 36, resolution: int = 64)
     return export.write_gif(path, render_views(trainer, cams).rgb, fps=12)
 
 
-def write_mesh(trainer, path: Path, resolution: int = MESH_RESOLUTION) -> Path:
+def write_mesh(
+    trainer, path: Path, resolution: int = MESH_RESOLUTION, threshold: float = MESH_THRESHOLD
+) -> Path:
     """Marching cubes on the density at ``MESH_THRESHOLD``; vertex colours from the albedo head
     (grey for a latent head)."""
     field = trainer.field
     density = export.density_grid(field.density, resolution, trainer.config.field.aabb)
-    vertices, faces = export.extract_mesh(density, MESH_THRESHOLD, trainer.config.field.aabb)
+    vertices, faces = export.extract_mesh(density, threshold, trainer.config.field.aabb)
     colors = None
     if len(vertices) and trainer.config.method == "dreamfusion":
         with torch.no_grad():

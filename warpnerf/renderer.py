@@ -50,7 +50,7 @@ class RenderConfig:
     max_samples: int = 256
     """Cap on samples per ray."""
     normal_step: float = 1.0 / 128
-    """Central-difference step of the normals (about a fine cell of the grid)."""
+    """Forward-difference step of the normals (about a fine cell of the grid)."""
     normal_min_weight: float = 1e-3
     """Samples with a compositing weight below this get no normal (ambient light)."""
     ambient: float = 0.35
@@ -123,6 +123,10 @@ def render_rays(
         raise ValueError(f"shading {shading!r} needs the albedo head, the field has a latent head")
     if shaded and (light_dirs is None or image_index is None):
         raise ValueError(f"shading {shading!r} needs light_dirs and image_index")
+    if shaded:
+        _checks.check_tensor("light_dirs", light_dirs, shape=[None, 3], dtypes=[torch.float32])
+        int_types = [torch.int32, torch.int64]
+        _checks.check_tensor("image_index", image_index, shape=[n_rays], dtypes=int_types)
     samples = grid.march(origins, directions, cfg.step_size, max_samples=cfg.max_samples)
     rays = samples.ray_indices.long()
     mid = 0.5 * (samples.t_starts + samples.t_ends)
@@ -132,7 +136,7 @@ def render_rays(
     features = head
     if shaded and points.shape[0] > 0:
         with torch.no_grad():
-            ones = torch.ones(points.shape[0], 1, dtype=density.dtype)
+            ones = torch.ones(points.shape[0], 1, dtype=density.dtype, device=density.device)
             weights = composite(
                 density.detach(),
                 ones,
@@ -209,7 +213,7 @@ def render_images(
     )
     origins, directions = generate_rays(cams, res)
     n = len(cams)
-    index = torch.arange(n, dtype=torch.int32).repeat_interleave(res * res)
+    index = torch.arange(n, dtype=torch.int32, device=origins.device).repeat_interleave(res * res)
     if shading != "albedo" and light_dirs is None:
         light_dirs = cams.light_directions
     out = render_rays(

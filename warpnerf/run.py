@@ -174,3 +174,27 @@ def generate(
         summary.update(outputs.evaluate_trainer(trainer))
     atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def load_run(folder: Path, prior=None) -> Trainer:
+    """The trainer of a run folder with its checkpoint loaded (for render, evaluate, export).
+
+    Raises:
+        FileNotFoundError: no such folder, no config.json or no checkpoint.pt.
+        ValueError: a malformed config or an unreadable checkpoint (named).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"run folder {folder} does not exist")
+    config = read_config(folder)
+    if not (folder / CHECKPOINT).exists():
+        raise FileNotFoundError(f"{folder} has no {CHECKPOINT} yet (the run has not saved one)")
+    state = load_checkpoint(folder / CHECKPOINT)
+    trainer = Trainer(config, prior if prior is not None else load_prior(config.prior))
+    try:
+        trainer.load_state_dict(state)
+    except (KeyError, RuntimeError, TypeError) as err:
+        raise ValueError(
+            f"checkpoint {folder / CHECKPOINT} does not fit its config: {err}"
+        ) from None
+    return trainer

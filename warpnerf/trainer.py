@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from warpnerf import _checks, methods, sds
-from warpnerf.cameras import sample_training_cameras
+from warpnerf.cameras import TRAINING_RANGES, CameraRanges, sample_training_cameras
 from warpnerf.field import FieldConfig, NeRFField
 from warpnerf.occupancy_grid import OccupancyGrid
 from warpnerf.renderer import RenderConfig
@@ -81,6 +81,8 @@ class GenerateConfig:
     """Steps between checkpoints (a kill loses at most this many)."""
     log_every: int = 10
     """Steps between lines of metrics.jsonl."""
+    cameras: CameraRanges = TRAINING_RANGES
+    """The box the step's cameras are drawn from (default: the benchmark's training box)."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
@@ -123,6 +125,7 @@ class GenerateConfig:
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
+        data["cameras"] = CameraRanges(**{k: tuple(v) for k, v in data["cameras"].items()})
         return cls(**data)
 
 
@@ -212,7 +215,9 @@ class Trainer:
     def train_step(self) -> dict:
         """One optimizer step; returns its log record."""
         cfg, gen, step = self.config, self.generator, self.step
-        cameras = sample_training_cameras(cfg.batch, gen, resolution=cfg.resolution)
+        cameras = sample_training_cameras(
+            cfg.batch, gen, ranges=cfg.cameras, resolution=cfg.resolution
+        )
         shading = methods.choose_shading(step, cfg.steps, cfg.shading, gen)
         lights = None
         if shading != "albedo":
@@ -250,14 +255,14 @@ class Trainer:
         self.schedule.observe(step, occupied=self.grid.occupied_fraction)
         return {
             "step": self.step,
-            "loss": float(loss),
-            "loss_sds": float(loss_sds),
+            "loss": float(loss.detach()),
+            "loss_sds": float(loss_sds.detach()),
             "grad_norm": float(result.grad.norm() / math.sqrt(cfg.batch)),
             "t": t.tolist(),
             "t_max": t_max,
             "shading": shading,
             "view": words,
-            "opacity": float(out.opacity.mean()),
+            "opacity": float(out.opacity.detach().mean()),
             "samples": out.n_samples,
             "occupied": self.grid.occupied_fraction,
         }

@@ -246,6 +246,7 @@ class DiffusersPrior(Prior):
     def __init__(self, folder: Path, device: torch.device, dtype: torch.dtype) -> None:
         from diffusers import AutoencoderKL, UNet2DConditionModel
         from transformers import AutoTokenizer, CLIPTextModel
+        from transformers.utils import logging as transformers_logging
 
         check_prior_folder(folder)
         self.folder, self.device, self.dtype = folder, device, dtype
@@ -259,6 +260,7 @@ class DiffusersPrior(Prior):
         self._abar64 = self.alphas_cumprod.double()  # the public float32 values, exactly
         has_record = (folder / "warpnerf_prior.json").is_file()
         self.record = read_json(folder, "warpnerf_prior.json") if has_record else {}
+        transformers_logging.disable_progress_bar()  # no "Loading weights" bar on every load
         self.tokenizer = _load_part(folder, "tokenizer", AutoTokenizer.from_pretrained)
         self.text_encoder = _load_part(folder, "text_encoder", CLIPTextModel.from_pretrained)
         kwargs = {"torch_dtype": dtype, "low_cpu_mem_usage": False}

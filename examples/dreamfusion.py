@@ -1,0 +1,78 @@
+"""DreamFusion on the CPU: a prompt becomes a NeRF by score distillation through the VAE.
+
+What it shows: the RGB (albedo) head of the hash-grid field is rendered by Warp kernels,
+shaded with albedo / Lambertian / textureless shading, encoded by the prior's VAE *with
+gradient*, and pushed by the SDS gradient of the embedded latent diffusion prior. Compare
+``latent_nerf.py``: the same loop, but the field renders the prior's latents directly and there
+is no VAE in the loop.
+
+    python examples/dreamfusion.py --prompt "a red cube" --steps 600 --out runs/df-cube
+
+Writes the run folder (config.json, checkpoint.pt, metrics.jsonl, turntable.gif, mesh.ply,
+summary.json) and prints the benchmark's scores when the prompt is in the catalogue.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from warpnerf.field import FieldConfig
+from warpnerf.ops.hash_encoding import HashGridConfig
+from warpnerf.prior.interface import load_prior
+from warpnerf.run import generate
+from warpnerf.trainer import GenerateConfig
+
+
+class Example:
+    """One DreamFusion run: build the config, train, report."""
+
+    def __init__(self, prompt: str, steps: int, out: Path, *, device: str, tiny: bool, seed: int):
+        if device != "cpu":
+            raise ValueError("this example runs on the CPU device (device='cpu')")
+        field = FieldConfig()
+        if tiny:  # a seconds-long smoke configuration (the example's test)
+            field = FieldConfig(
+                encoding=HashGridConfig(num_levels=4, log2_hashmap_size=12, max_resolution=64)
+            )
+        self.config = GenerateConfig(
+            prompt=prompt,
+            method="dreamfusion",
+            steps=steps,
+            seed=seed,
+            resolution=16 if tiny else 64,
+            batch=1 if tiny else 2,
+            field=field,
+        )
+        self.out = out
+        self.prior = load_prior()
+
+    def run(self, progress: bool = True) -> dict:
+        return generate(self.config, self.out, overwrite=True, progress=progress, prior=self.prior)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--prompt", default="a red cube")
+    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("runs/example-dreamfusion"))
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--tiny", action="store_true", help="tiny field and images (tests)")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    torch.manual_seed(args.seed)
+    example = Example(
+        args.prompt, args.steps, args.out, device=args.device, tiny=args.tiny, seed=args.seed
+    )
+    summary = example.run(progress=not args.quiet)
+    metrics = summary.get("metrics")
+    if metrics:
+        print(f"IoU {metrics['iou']:.3f}  PSNR {metrics['psnr']:.2f}  -> {args.out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

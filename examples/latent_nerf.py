@@ -1,0 +1,77 @@
+"""Latent-NeRF on the CPU: a NeRF that renders the prior's latents, trained by score distillation.
+
+What it shows: the hash-grid field has a 4-channel latent head; Warp kernels render it at the
+prior's latent size (16x16), over the latent of a white image, and the SDS gradient of the
+embedded latent diffusion prior is applied to that render directly: no VAE in the loop, so a
+step costs a fraction of DreamFusion's. Images come from decoding the latent renders with the
+VAE. Compare ``dreamfusion.py``: the same loop with an RGB head and a VAE encode.
+
+    python examples/latent_nerf.py --prompt "a red cube" --steps 1200 --out runs/ln-cube
+
+Writes the run folder (config.json, checkpoint.pt, metrics.jsonl, turntable.gif, mesh.ply,
+summary.json) and prints the benchmark's scores when the prompt is in the catalogue.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from warpnerf.field import FieldConfig
+from warpnerf.ops.hash_encoding import HashGridConfig
+from warpnerf.prior.interface import load_prior
+from warpnerf.run import generate
+from warpnerf.trainer import GenerateConfig
+
+
+class Example:
+    """One Latent-NeRF run: build the config, train, report."""
+
+    def __init__(self, prompt: str, steps: int, out: Path, *, device: str, tiny: bool, seed: int):
+        if device != "cpu":
+            raise ValueError("this example runs on the CPU device (device='cpu')")
+        field = FieldConfig()
+        if tiny:  # a seconds-long smoke configuration (the example's test)
+            field = FieldConfig(
+                encoding=HashGridConfig(num_levels=4, log2_hashmap_size=12, max_resolution=64)
+            )
+        self.config = GenerateConfig(
+            prompt=prompt,
+            method="latent-nerf",
+            steps=steps,
+            seed=seed,
+            batch=1 if tiny else 4,
+            field=field,
+        )
+        self.out = out
+        self.prior = load_prior()
+
+    def run(self, progress: bool = True) -> dict:
+        return generate(self.config, self.out, overwrite=True, progress=progress, prior=self.prior)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--prompt", default="a red cube")
+    parser.add_argument("--steps", type=int, default=1200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("runs/example-latent-nerf"))
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--tiny", action="store_true", help="tiny field and images (tests)")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    torch.manual_seed(args.seed)
+    example = Example(
+        args.prompt, args.steps, args.out, device=args.device, tiny=args.tiny, seed=args.seed
+    )
+    summary = example.run(progress=not args.quiet)
+    metrics = summary.get("metrics")
+    if metrics:
+        print(f"IoU {metrics['iou']:.3f}  PSNR {metrics['psnr']:.2f}  -> {args.out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
