@@ -5,7 +5,8 @@
   lower, and encode them with the prior's VAE **with gradient**: SDS's gradient on the latents
   flows back through the encoder into the field.
 - ``latent_nerf_latents`` (Latent-NeRF, the latent head): render the prior's latent channels
-  directly at the latent resolution; no VAE in the loop.
+  directly at the latent resolution, over the latent of a white image (``white_latent``); no
+  VAE in the loop.
 
 Both take the same cameras and return ``(latents [B, C, h, w], render)``. The shared helpers
 pick each step's shading (albedo during a warm-up, then albedo / Lambertian / textureless with
@@ -118,23 +119,36 @@ def latent_nerf_latents(
     background: torch.Tensor,
     render: RenderConfig,
 ) -> tuple[torch.Tensor, ImageRender]:
-    """Render the latent head at the prior's latent size; returns latents [B, C, h, w] (channels
-    first, as the UNet takes them) and the render."""
+    """Render the latent head at the prior's latent size over ``background`` ([C] or [h, w, C],
+    e.g. ``white_latent``); returns latents [B, C, h, w] (channels first, as the UNet takes
+    them) and the render."""
     out = render_images(
         field,
         grid,
         cameras,
         resolution=prior.latent_size,
         shading="albedo",
-        background=background,
+        background=per_ray_background(background, len(cameras)),
         config=render,
     )
     return out.image.permute(0, 3, 1, 2), out
 
 
-def white_latent(prior) -> torch.Tensor:
-    """[C] the prior's latent of a white image (the Latent-NeRF background), spatial mean."""
-    size = prior.image_size
+def white_latent(prior, side: int | None = None) -> torch.Tensor:
+    """[side, side, C] the prior's latent of a white image of ``side * latent_scale`` pixels
+    (default: the prior's latent size): the Latent-NeRF background, per pixel. A VAE's latent of
+    white is not spatially constant (its borders differ); a constant background would leave SDS
+    a reason to paint that structure with density, a haze in front of the background."""
+    side = prior.latent_size if side is None else side
+    size = side * prior.latent_scale
     with torch.no_grad():
         white = torch.ones(1, size, size, 3, device=prior.device)
-        return prior.encode_image(white).mean(dim=(0, 2, 3)).float()
+        return prior.encode_image(white)[0].permute(1, 2, 0).float().contiguous()
+
+
+def per_ray_background(background: torch.Tensor, n_images: int) -> torch.Tensor:
+    """A [C] background as it is, or an [H, W, C] one as [n_images * H * W, C] (ray order of
+    ``render_images``)."""
+    if background.dim() == 1:
+        return background
+    return background.reshape(-1, background.shape[-1]).repeat(n_images, 1)

@@ -15,10 +15,11 @@ from typing import NamedTuple
 
 import torch
 
-from warpnerf import export
+from warpnerf import export, methods
 from warpnerf.cameras import Cameras, evaluation_cameras
 from warpnerf.catalogue import load_catalogue
 from warpnerf.evaluate import failure, ground_truth, score_views
+from warpnerf.methods import white_latent
 from warpnerf.renderer import render_images
 
 #: Density above which a point is inside the exported mesh (opacity 1 - exp(-10 * 0.01) ~ 0.1
@@ -56,13 +57,9 @@ def render_views(trainer, cameras: Cameras, shading: str = "lambertian", chunk: 
         else:
             prior = trainer.prior
             side = cams.resolution // prior.latent_scale
+            background = methods.per_ray_background(white_latent(prior, side), len(cams))
             lat = render_images(
-                field,
-                grid,
-                cams,
-                resolution=side,
-                background=trainer.background,
-                config=cfg.render,
+                field, grid, cams, resolution=side, background=background, config=cfg.render
             )
             rgbs.append(prior.decode_latents(lat.image.permute(0, 3, 1, 2)).float().clamp(0, 1))
             opacities.append(render_images(field, grid, cams, config=cfg.render).opacity)

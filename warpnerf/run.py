@@ -177,7 +177,8 @@ def generate(
 
 
 def load_run(folder: Path, prior=None) -> Trainer:
-    """The trainer of a run folder with its checkpoint loaded (for render, evaluate, export).
+    """The trainer of a run folder with its checkpoint loaded (for render, evaluate, export);
+    a ``warpnerf fit`` folder gives its ``FitTrainer``.
 
     Raises:
         FileNotFoundError: no such folder, no config.json or no checkpoint.pt.
@@ -186,6 +187,10 @@ def load_run(folder: Path, prior=None) -> Trainer:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"run folder {folder} does not exist")
+    if (folder / CONFIG).exists() and '"scene_id"' in (folder / CONFIG).read_text():
+        from warpnerf.fit import load_fit  # a `warpnerf fit` folder
+
+        return load_fit(folder)
     config = read_config(folder)
     if not (folder / CHECKPOINT).exists():
         raise FileNotFoundError(f"{folder} has no {CHECKPOINT} yet (the run has not saved one)")

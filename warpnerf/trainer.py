@@ -218,9 +218,11 @@ class Trainer:
         cameras = sample_training_cameras(
             cfg.batch, gen, ranges=cfg.cameras, resolution=cfg.resolution
         )
-        shading = methods.choose_shading(step, cfg.steps, cfg.shading, gen)
+        shading = "latent"  # Latent-NeRF composites its latent head as it is
+        if cfg.method == "dreamfusion":
+            shading = methods.choose_shading(step, cfg.steps, cfg.shading, gen)
         lights = None
-        if shading != "albedo":
+        if shading not in ("albedo", "latent"):
             lights = methods.jittered_lights(cameras, cfg.shading.light_jitter, gen)
         latents, out = self.latents(cameras, shading, lights)
         words = cameras.view_words()
