@@ -175,3 +175,22 @@ def test_config_round_trips_through_json():
 def test_bad_config_names_the_argument(changes, name):
     with pytest.raises(ValueError, match=name):
         replace(TINY, **changes)
+
+
+def test_cli_commands_work_on_a_fit_folder(fitted, tmp_path, capsys, one_torch_thread):
+    from warpnerf import cli
+
+    _, folder = fitted
+    cams = tmp_path / "c.json"
+    cams.write_text(
+        json.dumps([{"azimuth": 0, "elevation": 15, "distance": 2.3, "fovy": 45, "resolution": 16}])
+    )
+    assert (
+        cli.main(["render", str(folder), "--cameras", str(cams), "--out", str(tmp_path / "r.npz")])
+        == 0
+    )
+    assert cli.main(["export", str(folder), "--mesh", str(tmp_path / "m.obj")]) == 0
+    assert (tmp_path / "m.obj").stat().st_size > 0
+    assert cli.main(["fit", "dragon", "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "dragon" in err[0] and not (tmp_path / "never").exists()

@@ -88,13 +88,13 @@ def write_turntable(trainer, path: Path, frames: int = 36, resolution: int = 64)
 def write_mesh(
     trainer, path: Path, resolution: int = MESH_RESOLUTION, threshold: float = MESH_THRESHOLD
 ) -> Path:
-    """Marching cubes on the density at ``MESH_THRESHOLD``; vertex colours from the albedo head
-    (grey for a latent head)."""
+    """Marching cubes on the density at ``threshold``; in a .ply, vertex colours from the albedo
+    head (none for a latent head or an .obj)."""
     field = trainer.field
     density = export.density_grid(field.density, resolution, trainer.config.field.aabb)
     vertices, faces = export.extract_mesh(density, threshold, trainer.config.field.aabb)
     colors = None
-    if len(vertices) and trainer.config.method == "dreamfusion":
+    if len(vertices) and trainer.config.method == "dreamfusion" and Path(path).suffix == ".ply":
         with torch.no_grad():
             colors = field(vertices.float().contiguous())[1].clamp(0, 1)
     return export.write_mesh(path, vertices, faces, colors)
