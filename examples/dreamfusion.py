@@ -6,7 +6,7 @@ gradient*, and pushed by the SDS gradient of the embedded latent diffusion prior
 ``latent_nerf.py``: the same loop, but the field renders the prior's latents directly and there
 is no VAE in the loop.
 
-    python examples/dreamfusion.py --prompt "a red cube" --steps 600 --out runs/df-cube
+    python examples/dreamfusion.py --prompt "a red cube" --out runs/df-cube
 
 Writes the run folder (config.json, checkpoint.pt, metrics.jsonl, turntable.gif, mesh.ply,
 summary.json) and prints the benchmark's scores when the prompt is in the catalogue.
@@ -29,7 +29,9 @@ from warpnerf.trainer import GenerateConfig
 class Example:
     """One DreamFusion run: build the config, train, report."""
 
-    def __init__(self, prompt: str, steps: int, out: Path, *, device: str, tiny: bool, seed: int):
+    def __init__(
+        self, prompt: str, steps: int | None, out: Path, *, device: str, tiny: bool, seed: int
+    ):
         if device != "cpu":
             raise ValueError("this example runs on the CPU device (device='cpu')")
         field = FieldConfig()
@@ -56,7 +58,7 @@ class Example:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--prompt", default="a red cube")
-    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--steps", type=int, help="default: the method's (DEFAULT_STEPS)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/example-dreamfusion"))
     parser.add_argument("--device", default="cpu")

@@ -6,7 +6,7 @@ embedded latent diffusion prior is applied to that render directly: no VAE in th
 step costs a fraction of DreamFusion's. Images come from decoding the latent renders with the
 VAE. Compare ``dreamfusion.py``: the same loop with an RGB head and a VAE encode.
 
-    python examples/latent_nerf.py --prompt "a red cube" --steps 1200 --out runs/ln-cube
+    python examples/latent_nerf.py --prompt "a red cube" --out runs/ln-cube
 
 Writes the run folder (config.json, checkpoint.pt, metrics.jsonl, turntable.gif, mesh.ply,
 summary.json) and prints the benchmark's scores when the prompt is in the catalogue.
@@ -29,7 +29,9 @@ from warpnerf.trainer import GenerateConfig
 class Example:
     """One Latent-NeRF run: build the config, train, report."""
 
-    def __init__(self, prompt: str, steps: int, out: Path, *, device: str, tiny: bool, seed: int):
+    def __init__(
+        self, prompt: str, steps: int | None, out: Path, *, device: str, tiny: bool, seed: int
+    ):
         if device != "cpu":
             raise ValueError("this example runs on the CPU device (device='cpu')")
         field = FieldConfig()
@@ -42,7 +44,7 @@ class Example:
             method="latent-nerf",
             steps=steps,
             seed=seed,
-            batch=1 if tiny else 4,
+            batch=1 if tiny else 2,
             field=field,
         )
         self.out = out
@@ -55,7 +57,7 @@ class Example:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--prompt", default="a red cube")
-    parser.add_argument("--steps", type=int, default=1200)
+    parser.add_argument("--steps", type=int, help="default: the method's (DEFAULT_STEPS)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs/example-latent-nerf"))
     parser.add_argument("--device", default="cpu")

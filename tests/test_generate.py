@@ -154,16 +154,16 @@ def _killed_run(out: Path, config: GenerateConfig, kill_at_step: int) -> None:
 
 @pytest.mark.slow
 def test_resume_after_kill_ends_where_an_uninterrupted_run_ends(prior, tmp_path):
-    config = tiny_config("latent-nerf", steps=30, checkpoint_every=10, log_every=5)
+    config = tiny_config("latent-nerf", steps=12, checkpoint_every=4, log_every=2)
     reference = tmp_path / "reference"
     generate(config, reference, progress=False, prior=prior, artifacts=False)
     killed = tmp_path / "killed"
-    _killed_run(killed, config, kill_at_step=10)
+    _killed_run(killed, config, kill_at_step=4)
     state = torch.load(killed / "checkpoint.pt", weights_only=False)
-    assert 10 <= state["step"] < 30
+    assert 4 <= state["step"] < 12
     generate(None, killed, resume=True, progress=False, prior=prior, artifacts=False)
     a, b = load_run(reference, prior), load_run(killed, prior)
-    assert a.step == b.step == 30
+    assert a.step == b.step == 12
     for (name, x), (_, y) in zip(
         a.field.state_dict().items(), b.field.state_dict().items(), strict=True
     ):

@@ -6,8 +6,9 @@ are removed only once the new run's arguments and prompt have been checked). Eve
 before anything is written. The loop writes ``metrics.jsonl`` and an atomic checkpoint every
 ``checkpoint_every`` steps; on resume, metric lines past the checkpoint's step are dropped so the
 record matches the state. At the end: ``checkpoint.pt``, ``turntable.gif``, ``mesh.ply`` and
-``summary.json`` (wall time, s/step, peak RSS, parameters, and the benchmark's metrics when the
-prompt is in the catalogue).
+``summary.json`` (``wall_time_s``: this session's training and outputs; ``train_time_s``: time
+in training steps over every session of the run; s/step; peak RSS; parameters; and the
+benchmark's metrics when the prompt is in the catalogue).
 """
 
 from __future__ import annotations
@@ -112,6 +113,7 @@ def train(trainer: Trainer, out: Path, metrics: list[dict], *, progress=True, st
             start = time.perf_counter()
             record = trainer.train_step()
             times.append(time.perf_counter() - start)
+            trainer.elapsed_s += times[-1]
             record["s_per_step"] = times[-1]
             bar.update(1)
             if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
@@ -164,6 +166,7 @@ def generate(
         "method": trainer.config.method,
         "steps": trainer.step,
         "wall_time_s": round(wall, 2),
+        "train_time_s": round(trainer.elapsed_s, 2),
         "s_per_step_median": statistics.median(times[5:] or times) if times else None,
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "parameters": trainer.field.num_parameters(),

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import os
-import time
 from dataclasses import asdict, dataclass, replace
 from dataclasses import field as dc_field
 from pathlib import Path
@@ -34,6 +33,11 @@ from warpnerf.field import FieldConfig, NeRFField
 from warpnerf.occupancy_grid import OccupancyGrid
 from warpnerf.renderer import RenderConfig
 
+#: Steps per method when not given. Measured on the cube, pineapple and frog with the embedded
+#: prior (docs/generation.md): Latent-NeRF's mean IoU peaks at 200-400 steps and then falls as
+#: density haze grows; DreamFusion's still rises at 600.
+DEFAULT_STEPS = {"dreamfusion": 800, "latent-nerf": 400}
+
 
 @dataclass(frozen=True)
 class GenerateConfig:
@@ -43,8 +47,8 @@ class GenerateConfig:
     """The text prompt (without a view word; the view word is appended per camera)."""
     method: str = "dreamfusion"
     """``dreamfusion`` (RGB head + VAE) or ``latent-nerf`` (latent head)."""
-    steps: int = 1200
-    """Optimizer steps."""
+    steps: int | None = None
+    """Optimizer steps; None: the method's default (``DEFAULT_STEPS``)."""
     seed: int = 0
     """Seed of the run's generator and of the field's initialisation."""
     prior: str | None = None
@@ -59,8 +63,10 @@ class GenerateConfig:
     """w(t): one of ``sds.WEIGHTINGS``."""
     batch: int = 2
     """Cameras per step."""
-    resolution: int = 64
-    """DreamFusion render side (upsampled to the prior's image size when lower)."""
+    resolution: int = 32
+    """DreamFusion render side, upsampled (bilinear) to the prior's image size when lower.
+    32 measured against 64 on the cube, side by side (1 torch thread, a busy machine): 0.37 vs
+    1.05 s/step (28.5k vs 114k samples) and IoU 0.848 vs 0.844 after 600 steps."""
     lr: float = 1e-2
     """Adam learning rate of the hash table."""
     lr_mlp: float = 1e-3
@@ -92,6 +98,8 @@ class GenerateConfig:
             raise ValueError(f"prompt must be a non-empty string, got {self.prompt!r}")
         if self.method not in methods.METHODS:
             raise ValueError(f"method must be one of {methods.METHODS}, got {self.method!r}")
+        if self.steps is None:
+            object.__setattr__(self, "steps", DEFAULT_STEPS[self.method])
         _checks.check_int("steps", self.steps, low=1)
         _checks.check_int("seed", self.seed, low=0)
         _checks.check_float("guidance_scale", self.guidance_scale, low=0.0)
@@ -179,6 +187,7 @@ class Trainer:
         else:
             self.background = methods.white_latent(prior)
         self.step = 0
+        self.elapsed_s = 0.0  #: seconds spent in train_step, over every session of the run
 
     def embedding(self, word: str) -> torch.Tensor:
         """[1, L, D] text embedding of "<prompt>, <word> view" (cached per view word)."""
@@ -274,6 +283,7 @@ class Trainer:
     def state_dict(self) -> dict:
         return {
             "step": self.step,
+            "elapsed_s": self.elapsed_s,
             "field": self.field.state_dict(),
             "grid": self.grid.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -283,6 +293,7 @@ class Trainer:
 
     def load_state_dict(self, state: dict) -> None:
         self.step = int(state["step"])
+        self.elapsed_s = float(state.get("elapsed_s", 0.0))
         self.field.load_state_dict(state["field"])
         self.grid.load_state_dict(state["grid"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -301,7 +312,3 @@ def load_checkpoint(path: Path) -> dict:
         raise
     except Exception as err:  # a truncated or foreign file
         raise ValueError(f"cannot read checkpoint {path}: {err}") from None
-
-
-def timer() -> float:
-    return time.perf_counter()
