@@ -43,10 +43,15 @@ from warpnerf import _checks, outputs, run
 from warpnerf.cameras import generate_rays, sample_training_cameras
 from warpnerf.catalogue import Scene, load_catalogue
 from warpnerf.field import FieldConfig, NeRFField
-from warpnerf.occupancy_grid import OccupancyGrid
 from warpnerf.ops.sdf_scene import render_scene
 from warpnerf.renderer import RenderConfig, render_rays
-from warpnerf.trainer import atomic_save, atomic_write_text, load_checkpoint
+from warpnerf.trainer import (
+    atomic_save,
+    atomic_write_text,
+    build_grid,
+    build_optimizer,
+    load_checkpoint,
+)
 
 
 def catalogue_scene(scene_id: str) -> Scene:
@@ -185,17 +190,8 @@ class FitTrainer:
         self.origins = origins.reshape(cfg.views, pixels, 3)
         self.directions = directions.reshape(cfg.views, pixels, 3)
         self.lights = self.cameras.light_directions.float()
-        self.grid = OccupancyGrid(
-            cfg.grid_resolution,
-            cfg.field.aabb,
-            warmup_steps=cfg.grid_warmup,
-            evaluate_every=cfg.grid_every,
-        )
-        params = [
-            {"params": [self.field.encoding.table], "lr": cfg.lr},
-            {"params": list(self.field.mlp.parameters()), "lr": cfg.lr_mlp},
-        ]
-        self.optimizer = torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15)
+        self.grid = build_grid(cfg)
+        self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp)
         self.background = torch.ones(3)
         self.step = 0
 

@@ -137,6 +137,26 @@ class GenerateConfig:
         return cls(**data)
 
 
+def build_grid(cfg) -> OccupancyGrid:
+    """The occupancy grid of a run config (``grid_resolution``, ``grid_warmup``, ``grid_every``,
+    ``field.aabb``): shared by generation and ``fit``."""
+    return OccupancyGrid(
+        cfg.grid_resolution,
+        cfg.field.aabb,
+        warmup_steps=cfg.grid_warmup,
+        evaluate_every=cfg.grid_every,
+    )
+
+
+def build_optimizer(field: NeRFField, lr: float, lr_mlp: float) -> torch.optim.Adam:
+    """Adam over the hash table (``lr``, eps 1e-15 as Instant-NGP) and the MLP (``lr_mlp``)."""
+    params = [
+        {"params": [field.encoding.table], "lr": lr},
+        {"params": list(field.mlp.parameters()), "lr": lr_mlp},
+    ]
+    return torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15)
+
+
 def atomic_save(obj, path: Path) -> None:
     """torch.save to a temp file in the same folder, then rename over ``path``."""
     tmp = path.with_name(path.name + ".tmp")
@@ -171,17 +191,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.field = NeRFField(cfg.field, self.generator)
-        self.grid = OccupancyGrid(
-            cfg.grid_resolution,
-            cfg.field.aabb,
-            warmup_steps=cfg.grid_warmup,
-            evaluate_every=cfg.grid_every,
-        )
-        params = [
-            {"params": [self.field.encoding.table], "lr": cfg.lr},
-            {"params": list(self.field.mlp.parameters()), "lr": cfg.lr_mlp},
-        ]
-        self.optimizer = torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15)
+        self.grid = build_grid(cfg)
+        self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp)
         if cfg.method == "dreamfusion":
             self.background = torch.ones(3)
         else:
