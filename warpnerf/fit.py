@@ -37,7 +37,6 @@ from dataclasses import field as dc_field
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from warpnerf import _checks, outputs, run
 from warpnerf.cameras import generate_rays, sample_training_cameras
@@ -194,6 +193,7 @@ class FitTrainer:
         self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp)
         self.background = torch.ones(3)
         self.step = 0
+        self.elapsed_s = 0.0  #: seconds in train_step (``run.train`` counts them)
 
     def sample_rays(self) -> tuple[torch.Tensor, ...]:
         """One step's rays from the run's generator.
@@ -307,29 +307,9 @@ def load_fit(folder: Path) -> FitTrainer:
 
 
 def train(trainer: FitTrainer, out: Path, *, progress: bool = True) -> list[float]:
-    """Run the trainer to its last step, logging to ``metrics.jsonl`` and checkpointing every
-    ``checkpoint_every`` steps and at the end. Returns the step times (seconds)."""
-    cfg, times = trainer.config, []
-    bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not progress, desc="fit")
-    with open(Path(out) / run.METRICS, "a") as log:
-        while trainer.step < cfg.steps:
-            start = time.perf_counter()
-            record = trainer.train_step()
-            times.append(time.perf_counter() - start)
-            record["s_per_step"] = times[-1]
-            bar.update(1)
-            if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
-                log.write(json.dumps(record) + "\n")
-                log.flush()
-                bar.set_postfix(
-                    psnr=f"{record['psnr']:.2f}",
-                    s_step=f"{statistics.median(times[-20:]):.3f}",
-                )
-            if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
-                trainer.save(Path(out) / run.CHECKPOINT)
-    bar.close()
-    trainer.save(Path(out) / run.CHECKPOINT)
-    return times
+    """Run the trainer to its last step with ``run.train`` (metrics.jsonl, checkpoints every
+    ``checkpoint_every`` steps and at the end). Returns the step times (seconds)."""
+    return run.train(trainer, out, [], progress=progress, postfix=("psnr",))
 
 
 def fit(config: FitConfig, out: Path, *, overwrite: bool = False, progress: bool = True) -> dict:

@@ -102,13 +102,23 @@ def _start_folder(out: Path, trainer: Trainer, resume: bool, metrics: list[dict]
     atomic_write_text(out / METRICS, "".join(json.dumps(r) + "\n" for r in metrics))
 
 
-def train(trainer: Trainer, out: Path, metrics: list[dict], *, progress=True, stop_after=None):
+def train(
+    trainer,
+    out: Path,
+    metrics: list[dict],
+    *,
+    progress=True,
+    stop_after=None,
+    postfix=("loss", "t_max"),
+):
     """Run the remaining steps, logging and checkpointing; ``stop_after`` (tests) stops after
-    that many steps of this call as if killed, without a final checkpoint. Returns step times."""
+    that many steps of this call as if killed, without a final checkpoint. ``postfix``: the
+    record keys the progress bar shows (beside s/step). Serves ``warpnerf fit`` too. Returns
+    step times."""
     cfg = trainer.config
     times: list[float] = []
     bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not progress, desc=cfg.method)
-    with open(out / METRICS, "a") as log:
+    with open(Path(out) / METRICS, "a") as log:
         while trainer.step < cfg.steps:
             start = time.perf_counter()
             record = trainer.train_step()
@@ -119,18 +129,15 @@ def train(trainer: Trainer, out: Path, metrics: list[dict], *, progress=True, st
             if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
                 log.write(json.dumps(record) + "\n")
                 log.flush()
-                bar.set_postfix(
-                    loss=f"{record['loss']:.3g}",
-                    t_max=f"{record['t_max']:.2f}",
-                    s_step=f"{statistics.median(times[-20:]):.3f}",
-                )
+                shown = {k: f"{record[k]:.3g}" for k in postfix}
+                bar.set_postfix(**shown, s_step=f"{statistics.median(times[-20:]):.3f}")
             if stop_after is not None and len(times) >= stop_after:
                 bar.close()
                 return times
-            if trainer.step % cfg.checkpoint_every == 0:
+            if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
                 trainer.save(out / CHECKPOINT)
     bar.close()
-    trainer.save(out / CHECKPOINT)
+    trainer.save(Path(out) / CHECKPOINT)
     return times
 
 
