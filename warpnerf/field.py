@@ -146,6 +146,13 @@ class NeRFField(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    def param_groups(self, lr: float, lr_mlp: float) -> list[dict]:
+        """Adam groups: the hash table at ``lr``, the MLP at ``lr_mlp``."""
+        return [
+            {"params": [self.encoding.table], "lr": lr},
+            {"params": list(self.mlp.parameters()), "lr": lr_mlp},
+        ]
+
     def blob(self, points: torch.Tensor) -> torch.Tensor:
         """[M] the density blob's pre-activation offset at world points [M, 3]."""
         cfg = self.config

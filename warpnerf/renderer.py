@@ -78,6 +78,10 @@ class RenderOutput(NamedTuple):
     depth: torch.Tensor  #: [R] expected depth (no background term)
     n_samples: int  #: samples marched
     orientation: torch.Tensor | None  #: scalar orientation penalty (shaded renders only)
+    interlevel: torch.Tensor | None = None
+    """Proposal sampler's interlevel loss of this render (grad enabled, nerfacto only)."""
+    distortion: torch.Tensor | None = None
+    """Mip-NeRF 360 distortion loss of the final samples (grad enabled, nerfacto only)."""
 
 
 def check_shading(shading: str) -> str:
@@ -169,7 +173,20 @@ def render_rays(
         background,
         stop_eps=cfg.stop_eps,
     )
-    return RenderOutput(result.color, result.opacity, result.depth, points.shape[0], orientation)
+    interlevel = distortion = None
+    if torch.is_grad_enabled() and hasattr(grid, "interlevel_loss"):
+        weights = result.weights.detach()
+        interlevel = grid.interlevel_loss(weights)
+        distortion = grid.distortion_loss(result.weights)
+    return RenderOutput(
+        result.color,
+        result.opacity,
+        result.depth,
+        points.shape[0],
+        orientation,
+        interlevel,
+        distortion,
+    )
 
 
 class ImageRender(NamedTuple):
@@ -180,6 +197,8 @@ class ImageRender(NamedTuple):
     depth: torch.Tensor  #: [N, H, W]
     n_samples: int
     orientation: torch.Tensor | None
+    interlevel: torch.Tensor | None = None
+    distortion: torch.Tensor | None = None
 
 
 def render_images(
@@ -234,4 +253,6 @@ def render_images(
         out.depth.reshape(shape),
         out.n_samples,
         out.orientation,
+        out.interlevel,
+        out.distortion,
     )

@@ -37,6 +37,9 @@ from warpnerf.renderer import RenderConfig
 #: prior (docs/generation.md): Latent-NeRF's mean IoU peaks at 200-400 steps and then falls as
 #: density haze grows; DreamFusion's still rises at 600.
 DEFAULT_STEPS = {"dreamfusion": 800, "latent-nerf": 400}
+#: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
+#: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
+BACKENDS = ("ngp", "nerfacto", "tensorf")
 
 
 @dataclass(frozen=True)
@@ -89,9 +92,25 @@ class GenerateConfig:
     """Steps between lines of metrics.jsonl."""
     cameras: CameraRanges = TRAINING_RANGES
     """The box the step's cameras are drawn from (default: the benchmark's training box)."""
+    backend: str = "ngp"
+    """The representation, one of ``BACKENDS``: ``ngp`` and ``nerfacto`` use ``field``,
+    ``tensorf`` uses ``tensorf``; ``ngp`` and ``tensorf`` sample through the occupancy grid,
+    ``nerfacto`` through the proposal networks of ``proposal``."""
+    lambda_interlevel: float = 1.0
+    """Weight of the proposal networks' interlevel loss (nerfacto)."""
+    lambda_distortion: float = 0.0
+    """Weight of the Mip-NeRF 360 distortion loss (nerfacto)."""
+    lambda_tv: float = 0.0
+    """Weight of the TensoRF planes' total variation (tensorf)."""
+    lambda_l1: float = 0.0
+    """Weight of the L1 norm of TensoRF's density factors (tensorf)."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
+    tensorf: object | None = None
+    """``warpnerf.tensorf.TensoRFConfig`` (filled with its defaults for the tensorf backend)."""
+    proposal: object | None = None
+    """``warpnerf.proposal.ProposalConfig`` (filled with its defaults for nerfacto)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.prompt, str) or not self.prompt.strip():
@@ -120,12 +139,33 @@ class GenerateConfig:
         _checks.check_int("grid_every", self.grid_every, low=1)
         _checks.check_int("checkpoint_every", self.checkpoint_every, low=1)
         _checks.check_int("log_every", self.log_every, low=1)
+        for name in ("lambda_interlevel", "lambda_distortion", "lambda_tv", "lambda_l1"):
+            _checks.check_float(name, getattr(self, name), low=0.0)
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         head = "albedo" if self.method == "dreamfusion" else "latent"
         if self.field.head != head:
             object.__setattr__(self, "field", replace(self.field, head=head))
+        if self.backend == "tensorf":
+            from warpnerf.tensorf import TensoRFConfig
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+            tcfg = self.tensorf if self.tensorf is not None else TensoRFConfig()
+            if not isinstance(tcfg, TensoRFConfig):
+                raise TypeError(f"tensorf must be a TensoRFConfig, got {type(tcfg).__name__}")
+            if tcfg.head != head or tcfg.latent_channels != self.field.latent_channels:
+                tcfg = replace(tcfg, head=head, latent_channels=self.field.latent_channels)
+            object.__setattr__(self, "tensorf", tcfg)
+        elif self.tensorf is not None:
+            raise ValueError(f"tensorf options need backend 'tensorf', got {self.backend!r}")
+        if self.backend == "nerfacto":
+            from warpnerf.proposal import ProposalConfig
+
+            pcfg = self.proposal if self.proposal is not None else ProposalConfig()
+            if not isinstance(pcfg, ProposalConfig):
+                raise TypeError(f"proposal must be a ProposalConfig, got {type(pcfg).__name__}")
+            object.__setattr__(self, "proposal", pcfg)
+        elif self.proposal is not None:
+            raise ValueError(f"proposal options need backend 'nerfacto', got {self.backend!r}")
 
     @classmethod
     def from_dict(cls, data: dict) -> GenerateConfig:
@@ -134,12 +174,42 @@ class GenerateConfig:
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
         data["cameras"] = CameraRanges(**{k: tuple(v) for k, v in data["cameras"].items()})
+        if data.get("tensorf") is not None:
+            from warpnerf.tensorf import TensoRFConfig
+
+            data["tensorf"] = TensoRFConfig.from_dict(data["tensorf"])
+        if data.get("proposal") is not None:
+            from warpnerf.proposal import ProposalConfig
+
+            data["proposal"] = ProposalConfig.from_dict(data["proposal"])
         return cls(**data)
 
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        for name in ("tensorf", "proposal"):
+            value = getattr(self, name)
+            data[name] = None if value is None else value.to_dict()
+        return data
 
-def build_grid(cfg) -> OccupancyGrid:
-    """The occupancy grid of a run config (``grid_resolution``, ``grid_warmup``, ``grid_every``,
-    ``field.aabb``): shared by generation and ``fit``."""
+
+def build_field(cfg, generator: torch.Generator | None = None):
+    """The field of a run config: ``NeRFField(cfg.field)``, or ``TensoRFField(cfg.tensorf)`` for
+    the tensorf backend."""
+    if getattr(cfg, "backend", "ngp") == "tensorf":
+        from warpnerf.tensorf import TensoRFField
+
+        return TensoRFField(cfg.tensorf, generator)
+    return NeRFField(cfg.field, generator)
+
+
+def build_grid(cfg, generator: torch.Generator | None = None):
+    """The sampler of a run config: the occupancy grid (``grid_resolution``, ``grid_warmup``,
+    ``grid_every``, ``field.aabb``; shared by generation and ``fit``), or for the nerfacto backend
+    the proposal networks of ``cfg.proposal``."""
+    if getattr(cfg, "backend", "ngp") == "nerfacto":
+        from warpnerf.proposal import ProposalSampler
+
+        return ProposalSampler(cfg.proposal, generator)
     return OccupancyGrid(
         cfg.grid_resolution,
         cfg.field.aabb,
@@ -148,12 +218,12 @@ def build_grid(cfg) -> OccupancyGrid:
     )
 
 
-def build_optimizer(field: NeRFField, lr: float, lr_mlp: float) -> torch.optim.Adam:
-    """Adam over the hash table (``lr``, eps 1e-15 as Instant-NGP) and the MLP (``lr_mlp``)."""
-    params = [
-        {"params": [field.encoding.table], "lr": lr},
-        {"params": list(field.mlp.parameters()), "lr": lr_mlp},
-    ]
+def build_optimizer(field, lr: float, lr_mlp: float, sampler=None) -> torch.optim.Adam:
+    """Adam (eps 1e-15 as Instant-NGP) over the field's groups (``field.param_groups``: the
+    table or factors at ``lr``, the MLP at ``lr_mlp``) and a trainable sampler's (``lr``)."""
+    params = field.param_groups(lr, lr_mlp)
+    if sampler is not None and hasattr(sampler, "param_groups"):
+        params += sampler.param_groups(lr)
     return torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15)
 
 
@@ -190,15 +260,20 @@ class Trainer:
             self.config = cfg = replace(cfg, field=fixed)
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.field = NeRFField(cfg.field, self.generator)
-        self.grid = build_grid(cfg)
-        self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp)
+        self.field = build_field(cfg, self.generator)
+        self.grid = build_grid(cfg, self.generator)
+        self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp, self.grid)
         if cfg.method == "dreamfusion":
             self.background = torch.ones(3)
         else:
             self.background = methods.white_latent(prior)
         self.step = 0
         self.elapsed_s = 0.0  #: seconds spent in train_step, over every session of the run
+
+    def num_parameters(self) -> int:
+        """Trainable parameters of the field and of the sampler (nerfacto's proposal networks)."""
+        own = sum(p.numel() for p in self.grid.parameters() if p.requires_grad)
+        return self.field.num_parameters() + own
 
     def embedding(self, word: str) -> torch.Tensor:
         """[1, L, D] text embedding of "<prompt>, <word> view" (cached per view word)."""
@@ -269,12 +344,22 @@ class Trainer:
             loss = loss + cfg.lambda_entropy * entropy
         if cfg.lambda_orientation and out.orientation is not None:
             loss = loss + cfg.lambda_orientation * out.orientation
+        if cfg.lambda_interlevel and out.interlevel is not None:
+            loss = loss + cfg.lambda_interlevel * out.interlevel
+        if cfg.lambda_distortion and out.distortion is not None:
+            loss = loss + cfg.lambda_distortion * out.distortion
+        if cfg.lambda_tv and hasattr(self.field, "tv_loss"):
+            loss = loss + cfg.lambda_tv * self.field.tv_loss()
+        if cfg.lambda_l1 and hasattr(self.field, "l1_density"):
+            loss = loss + cfg.lambda_l1 * self.field.l1_density()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.grid.update(step, self.field.density, cfg.render.step_size, gen)
         self.step += 1
-        self.schedule.observe(step, occupied=self.grid.occupied_fraction)
+        self.schedule.observe(
+            step, occupied=self.grid.occupied_fraction, total_steps=cfg.steps
+        )
         return {
             "step": self.step,
             "loss": float(loss.detach()),
