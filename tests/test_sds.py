@@ -11,6 +11,7 @@ import torch
 from warpnerf.prior.oracle import OraclePrior
 from warpnerf.sds import (
     WEIGHTINGS,
+    AdaptiveMaxT,
     ConstantMaxT,
     LinearMaxT,
     clip_gradient_norm,
@@ -112,6 +113,9 @@ def test_constant_and_linear_schedules_at_begin_middle_end():
         ("linear:0.98:0.25", LinearMaxT(0.98, 0.25)),
         ("linear:0.9:0.25:0.1", LinearMaxT(0.9, 0.25, 0.1)),
         ("linear:0.9:0.25:0.1:0.8", LinearMaxT(0.9, 0.25, 0.1, 0.8)),
+        ("adaptive", AdaptiveMaxT()),
+        ("adaptive:0.25", AdaptiveMaxT(end=0.25)),
+        ("adaptive:0.9:0.25:0.5", AdaptiveMaxT(0.9, 0.25, 0.5)),
     ],
 )
 def test_parse_t_schedule_and_its_round_trips(text, want):
@@ -119,12 +123,13 @@ def test_parse_t_schedule_and_its_round_trips(text, want):
     assert got == want and type(got) is type(want)
     assert parse_t_schedule(got.to_text()) == want
     config = json.loads(json.dumps(got.to_config()))
-    assert config["kind"] in ("constant", "linear")
+    assert config["kind"] in ("constant", "linear", "adaptive")
     assert schedule_from_config(config) == want
 
 
 @pytest.mark.parametrize(
-    "text", ["cosine", "", "linear", "constant:0.5:0.3", "linear:1:2:3:4:5", "linear:abc"]
+    "text",
+    ["cosine", "", "linear", "constant:0.5:0.3", "linear:1:2:3:4:5", "linear:abc", "adaptive:1:2:3:4"],
 )
 def test_parse_t_schedule_lists_the_accepted_forms(text):
     with pytest.raises(ValueError, match="accepted: constant, constant:<value>, linear:<end>"):
@@ -155,6 +160,60 @@ def test_schedules_reject_bad_values():
     ]:
         with pytest.raises(ValueError, match=match):
             schedule_from_config(config)
+
+
+def _feed(schedule, fractions, start=0, every=16, total=400):
+    """Observe each fraction for ``every`` steps from step ``start`` (the trainer reports after
+    every step; only every ``every``-th is read)."""
+    for k, value in enumerate(fractions):
+        for offset in range(every):
+            schedule.observe(start + k * every + offset, occupied=value, total_steps=total)
+
+
+def test_adaptive_schedule_waits_for_the_geometry_to_settle_then_anneals():
+    s = AdaptiveMaxT(start=0.98, end=0.5, duration=0.25, tolerance=0.02, patience=3)
+    _feed(s, [1.0, 0.6, 0.4, 0.3, 0.2])  # shrinking fast: never calm
+    assert s.settled_at is None and s.calm == 0
+    assert s.t_max(80, 400) == 0.98 and s.t_max(400, 400) == 0.98  # unsettled: stays high
+    _feed(s, [0.2, 0.201, 0.2005, 0.2, 0.2], start=80)
+    # read at 80, 96, 112: calm three times in a row (changes <= 2%) -> settled at 112
+    assert s.settled_at == 112
+    assert s.t_max(112, 400) == 0.98
+    assert s.t_max(112 + 50, 400) == pytest.approx(0.98 - 0.5 * 0.48)
+    assert s.t_max(112 + 100, 400) == pytest.approx(0.5)
+    assert s.t_max(400, 400) == pytest.approx(0.5)
+    settled = s.settled_at
+    _feed(s, [0.9, 0.1], start=160)  # once settled it stays settled
+    assert s.settled_at == settled
+
+
+def test_adaptive_schedule_respects_earliest_and_resets_on_a_jump():
+    s = AdaptiveMaxT(patience=2, earliest=0.5)
+    _feed(s, [0.5, 0.5, 0.5, 0.5], total=200)  # calm, but before step 100
+    assert s.settled_at is None and s.calm == 3
+    s2 = AdaptiveMaxT(patience=2)
+    _feed(s2, [0.5, 0.5, 0.9, 0.9, 0.9])
+    assert s2.settled_at == 4 * 16  # the jump at k=2 reset the calm count
+
+
+def test_adaptive_schedule_state_survives_a_checkpoint():
+    s = AdaptiveMaxT(patience=2)
+    _feed(s, [0.5, 0.49, 0.4])
+    config = json.loads(json.dumps(s.to_config()))
+    back = schedule_from_config(config)
+    assert back == s and back.calm == s.calm and back.last == s.last
+    _feed(s, [0.4, 0.4], start=48)
+    _feed(back, [0.4, 0.4], start=48)
+    assert s.settled_at == back.settled_at == 64
+
+
+def test_adaptive_schedule_rejects_bad_values():
+    with pytest.raises(ValueError, match="patience must be in"):
+        AdaptiveMaxT(patience=0)
+    with pytest.raises(ValueError, match="duration must be in"):
+        AdaptiveMaxT(duration=2.0)
+    with pytest.raises(ValueError, match="tolerance must be"):
+        AdaptiveMaxT(tolerance=-1.0)
 
 
 # ---------------------------------------------------------------------------------- weightings

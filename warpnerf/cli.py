@@ -67,6 +67,9 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--steps", type=int, default=50, help="DDIM steps")
     sample.add_argument("--prior", help="prior folder (default: the embedded prior)")
     cli_runs.add_parsers(commands)
+    from warpnerf import cli_experiments
+
+    cli_experiments.add_parser(commands)
     return parser
 
 
@@ -80,6 +83,10 @@ def _run(args: argparse.Namespace) -> int:
         from warpnerf.bench.kernels import main as bench_kernels
 
         return bench_kernels(repeats=args.repeats, quick=args.quick, as_json=args.json)
+    if args.command == "experiments":
+        from warpnerf import cli_experiments
+
+        return cli_experiments.run(args)
     if args.command == "catalogue":
         from warpnerf.catalogue_png import write_catalogue_png
 

@@ -181,11 +181,87 @@ class LinearMaxT(MaxTSchedule):
         return f"linear:{self.start!r}:{self.end!r}:{self.begin!r}:{self.finish!r}"
 
 
-_SCHEDULES: dict[str, type[MaxTSchedule]] = {"constant": ConstantMaxT, "linear": LinearMaxT}
+@dataclass
+class AdaptiveMaxT(MaxTSchedule):
+    """``start`` until the run's geometry has settled, then linear to ``end`` over ``duration``.
+
+    The thesis proposed lowering the max t by hand, in its viewer, once the geometry stops
+    changing; this does it from the run itself, without ground truth. The trainer reports the
+    occupancy grid's occupied fraction after every step (``observe(step, occupied=...)``); it is
+    read every ``every`` steps (the grid's update period). An observation is *calm* when the
+    fraction moved by at most ``tolerance`` (relative) since the previous one; after
+    ``patience`` calm observations in a row, and not before fraction ``earliest`` of training,
+    the geometry counts as settled at that step (``settled_at``) and the anneal begins.
+    ``duration`` and ``earliest`` are fractions of the run's steps.
+
+    It is stateful: ``settled_at``, ``last`` (the last observed fraction) and ``calm`` are
+    fields, so ``to_config`` / ``schedule_from_config`` carry a run's state through a
+    checkpoint.
+    """
+
+    start: float = 0.98
+    end: float = 0.5
+    duration: float = 0.3
+    tolerance: float = 0.02
+    patience: int = 3
+    every: int = 16
+    earliest: float = 0.1
+    settled_at: int | None = None
+    last: float | None = None
+    calm: int = 0
+    kind = "adaptive"
+
+    def __post_init__(self) -> None:
+        for name in ("start", "end", "duration", "earliest"):
+            value = check_float(name, getattr(self, name), low=0.0, high=1.0)
+            object.__setattr__(self, name, value)
+        self.tolerance = check_float("tolerance", self.tolerance, low=0.0)
+        self.patience = check_int("patience", self.patience, low=1)
+        self.every = check_int("every", self.every, low=1)
+        self.calm = check_int("calm", self.calm, low=0)
+        if self.settled_at is not None:
+            self.settled_at = check_int("settled_at", self.settled_at, low=0)
+
+    def t_max(self, step: int, total_steps: int) -> float:
+        _progress(step, total_steps)
+        if self.settled_at is None or step <= self.settled_at:
+            return self.start
+        span = self.duration * total_steps
+        f = 1.0 if span <= 0 else min(1.0, (step - self.settled_at) / span)
+        return self.start + f * (self.end - self.start)
+
+    def observe(self, step: int, **stats) -> None:
+        """Reads ``stats["occupied"]`` (the occupied fraction) every ``every`` steps; needs
+        ``stats["total_steps"]`` for ``earliest`` (without it, ``earliest`` is not applied)."""
+        occupied = stats.get("occupied")
+        if self.settled_at is not None or occupied is None or step % self.every:
+            return
+        occupied = float(occupied)
+        if self.last is not None:
+            change = abs(occupied - self.last) / max(self.last, 1e-6)
+            self.calm = self.calm + 1 if change <= self.tolerance else 0
+        self.last = occupied
+        total = stats.get("total_steps")
+        early = total is not None and step < self.earliest * total
+        if self.calm >= self.patience and not early:
+            self.settled_at = step
+
+    def to_text(self) -> str:
+        """The CLI form ``adaptive:<start>:<end>:<duration>`` (``parse_t_schedule`` inverts it;
+        the detector's knobs keep their defaults there)."""
+        return f"adaptive:{self.start!r}:{self.end!r}:{self.duration!r}"
+
+
+_SCHEDULES: dict[str, type[MaxTSchedule]] = {
+    "constant": ConstantMaxT,
+    "linear": LinearMaxT,
+    "adaptive": AdaptiveMaxT,
+}
 #: The CLI forms ``parse_t_schedule`` accepts.
 SCHEDULE_FORMS = tuple(
     "constant constant:<value> linear:<end> linear:<start>:<end> linear:<start>:<end>:<begin> "
-    "linear:<start>:<end>:<begin>:<finish>".split()
+    "linear:<start>:<end>:<begin>:<finish> adaptive adaptive:<end> adaptive:<start>:<end> "
+    "adaptive:<start>:<end>:<duration>".split()
 )
 
 
@@ -201,7 +277,7 @@ def parse_t_schedule(text: str) -> MaxTSchedule:
         raise TypeError(f"t schedule must be a string, got {type(text).__name__}")
     accepted = "accepted: " + ", ".join(SCHEDULE_FORMS)
     kind, *numbers = [part.strip() for part in text.strip().lower().split(":")]
-    most = {"constant": 1, "linear": 4}.get(kind)
+    most = {"constant": 1, "linear": 4, "adaptive": 3}.get(kind)
     if most is None or len(numbers) > most or (kind == "linear" and not numbers):
         raise ValueError(f"unknown t schedule {text!r}; {accepted}")
     try:
@@ -210,7 +286,8 @@ def parse_t_schedule(text: str) -> MaxTSchedule:
         why = f"t schedule {text!r} has a part that is not a number"
         raise ValueError(f"{why}; {accepted}") from None
     linear = ("end",) if len(values) == 1 else ("start", "end", "begin", "finish")
-    names = ("value",) if kind == "constant" else linear
+    adaptive = ("end",) if len(values) == 1 else ("start", "end", "duration")
+    names = {"constant": ("value",), "linear": linear, "adaptive": adaptive}[kind]
     try:
         return _SCHEDULES[kind](**dict(zip(names, values, strict=False)))
     except ValueError as err:
@@ -398,3 +475,81 @@ def clip_gradient_norm(grad: torch.Tensor, max_norm: float) -> torch.Tensor:
     norms = torch.linalg.vector_norm(grad.reshape(grad.shape[0], -1), dim=1)
     factor = (max_norm / norms).clamp(max=1.0)
     return grad * factor.view(-1, *([1] * (grad.dim() - 1))).to(grad.dtype)
+
+
+# ----------------------------------------------------------- t_max set by hand (the viewer)
+
+
+@dataclass
+class OverriddenMaxT(MaxTSchedule):
+    """A schedule whose upper fraction was set by hand during training (``warpnerf.viewer``).
+
+    ``overrides`` lists ``[step, value, base_value]``, steps increasing: from ``step`` on the
+    schedule continues from ``value``, that is it keeps the base schedule's course shifted by
+    ``value - base_value`` (``base_value`` is what ``base`` gave at ``step``), clamped to
+    [0, 1]; the latest override at or before a step applies. A constant base stays at
+    ``value``; a linear anneal keeps its slope from ``value`` on. ``observe`` reaches the base
+    (an adaptive base keeps detecting), and ``to_config`` stores the base's state and the
+    overrides, so a resumed run continues exactly. Build it with ``override_t_max``.
+    """
+
+    base: MaxTSchedule | dict
+    overrides: list | None = None
+    kind = "override"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.base, dict):
+            self.base = schedule_from_config(self.base)
+        if not isinstance(self.base, MaxTSchedule) or isinstance(self.base, OverriddenMaxT):
+            raise TypeError(f"base must be a (not overridden) schedule, got {self.base!r}")
+        rows, last = [], -1
+        for row in self.overrides or []:
+            if not isinstance(row, (list, tuple)) or len(row) != 3:
+                raise ValueError(f"overrides must be [step, value, base_value] rows, got {row!r}")
+            step = check_int("override step", row[0], low=0)
+            if step < last:
+                raise ValueError(f"override steps must not decrease, got {step} after {last}")
+            value = check_float("override value", row[1], low=0.0, high=1.0)
+            rows.append([step, value, check_float("override base_value", row[2])])
+            last = step
+        self.overrides = rows
+
+    def t_max(self, step: int, total_steps: int) -> float:
+        current = self.base.t_max(step, total_steps)
+        active = [row for row in self.overrides if row[0] <= step]
+        if not active:
+            return current
+        _, value, base_value = active[-1]
+        return min(1.0, max(0.0, value + current - base_value))
+
+    def observe(self, step: int, **stats) -> None:
+        self.base.observe(step, **stats)
+
+    def to_config(self) -> dict:
+        rows = [list(row) for row in self.overrides]
+        return {"kind": self.kind, "base": self.base.to_config(), "overrides": rows}
+
+
+def override_t_max(
+    schedule: MaxTSchedule, step: int, value: float, total_steps: int
+) -> OverriddenMaxT:
+    """``schedule`` with its upper fraction set to ``value`` from ``step`` on (``OverriddenMaxT``;
+    an overridden schedule gets one more row, replacing one at the same step).
+
+    Raises:
+        ValueError: ``value`` outside [0, 1], ``step`` outside [0, total_steps] or before the
+            last override.
+    """
+    value = check_float("value", value, low=0.0, high=1.0)
+    _progress(step, total_steps)
+    if isinstance(schedule, OverriddenMaxT):
+        if schedule.overrides and schedule.overrides[-1][0] > step:
+            raise ValueError(f"step {step} is before the last override {schedule.overrides[-1]}")
+        result = OverriddenMaxT(schedule.base, [row for row in schedule.overrides if row[0] < step])
+    else:
+        result = OverriddenMaxT(schedule)
+    result.overrides.append([step, value, result.base.t_max(step, total_steps)])
+    return result
+
+
+_SCHEDULES["override"] = OverriddenMaxT

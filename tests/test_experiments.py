@@ -1,0 +1,189 @@
+"""Experiments: the plans, the statistics (Wilson interval, Pareto front, knee), the report, and
+reduced experiments run in process and as Ray tasks, resumed without redoing finished runs."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from warpnerf import cli, experiments
+from warpnerf.experiments import (
+    knee,
+    pareto_front,
+    plan_runs,
+    run_experiment,
+    summarise,
+    wilson_interval,
+)
+from warpnerf.trainer import GenerateConfig
+
+
+@pytest.mark.parametrize(
+    ("name", "count", "labels"),
+    [
+        ("methods", 5 * 10 * 3, {"method", "backend", "scene", "seed"}),
+        ("schedules", 5 * 2 * 5, {"schedule", "scene", "seed"}),
+        ("capacity", (12 + 4) * 4, {"backend", "knob", "value", "scene", "seed"}),
+    ],
+)
+def test_default_plans_cover_the_issue_grid(name, count, labels):
+    specs = plan_runs(name)
+    assert len(specs) == count
+    assert len({s.key for s in specs}) == count  # one folder per run
+    for spec in specs:
+        assert set(spec.labels) == labels
+        config = GenerateConfig.from_dict(json.loads(json.dumps(spec.config)))
+        assert config.to_dict() == spec.config  # a task rebuilds exactly this run
+        assert config.seed == spec.labels["seed"]
+
+
+def test_plans_set_what_their_labels_say():
+    by_key = {s.key: s for s in plan_runs("methods", seeds=1)}
+    spec = by_key["dreamfusion-tensorf-frog-s0"]
+    assert (spec.config["method"], spec.config["backend"]) == ("dreamfusion", "tensorf")
+    assert spec.config["prompt"] == "a frog"
+    assert not any(s.labels["method"] == "latent-nerf" and s.labels["backend"] == "tensorf"
+                   for s in by_key.values())  # the thesis's grid
+    sched = {s.labels["schedule"]: s.config["t_schedule"] for s in plan_runs("schedules")}
+    assert sched == {
+        "0.98": "constant:0.98",
+        "0.75": "linear:0.98:0.75",
+        "0.5": "linear:0.98:0.5",
+        "0.25": "linear:0.98:0.25",
+        "adaptive": "adaptive:0.98:0.5",
+    }
+    cap = {s.key: s.config for s in plan_runs("capacity", seeds=1, scenes=["cube"])}
+    assert cap["ngp-log2_T12-cube-s0"]["field"]["encoding"]["log2_hashmap_size"] == 12
+    assert cap["ngp-levels4-cube-s0"]["field"]["encoding"]["num_levels"] == 4
+    assert cap["ngp-occupancy128-cube-s0"]["grid_resolution"] == 128
+    ranks = cap["tensorf-ranks8-24-cube-s0"]["tensorf"]
+    assert (ranks["density_rank"], ranks["appearance_rank"]) == (8, 24)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"name": "ablation"}, "experiment must be one of"),
+        ({"name": "methods", "seeds": 0}, "seeds must be in"),
+        ({"name": "methods", "steps": 0}, "steps must be in"),
+        ({"name": "methods", "scenes": ["teapot"]}, "scenes must be catalogue ids"),
+        ({"name": "methods", "scenes": []}, "scenes must be catalogue ids"),
+        ({"name": "schedules", "eval_every": 0}, "eval_every must be in"),
+    ],
+)
+def test_plan_bad_input(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        plan_runs(**kwargs)
+
+
+def test_wilson_interval_known_values():
+    # reference values of the 95% Wilson score interval (z = 1.96)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    lo, hi = wilson_interval(10, 10)
+    assert lo == pytest.approx(0.7225, abs=1e-4) and hi == pytest.approx(1.0, abs=1e-12)
+    with pytest.raises(ValueError, match="failures must be in"):
+        wilson_interval(3, 2)
+
+
+def test_pareto_front_and_knee():
+    pts = [(1.0, 0.5), (2.0, 0.7), (3.0, 0.6), (4.0, 0.9), (4.0, 0.8), (0.5, 0.4)]
+    assert pareto_front(pts) == [5, 0, 1, 3]
+    rows = [
+        {"parameters": 100, "iou": 0.70},
+        {"parameters": 400, "iou": 0.795},
+        {"parameters": 800, "iou": 0.80},
+        {"parameters": 1600, "iou": 0.79},
+    ]
+    assert knee(rows)["parameters"] == 400  # within 1% of 0.80, the smallest
+    assert knee(rows, tolerance=0.0)["parameters"] == 800
+    assert knee([]) is None
+
+
+def _fake(labels, iou, wall=10.0):
+    return {
+        "labels": labels,
+        "metrics": {"iou": iou, "psnr": 20 * iou, "janus": None, "floater": 0.01},
+        "failed": iou < 0.5,
+        "wall_time_s": wall,
+        "s_per_step": wall / 100,
+        "parameters": 1000,
+        "peak_rss_mb": 500.0,
+    }
+
+
+def test_summarise_means_spreads_and_failure_rates():
+    runs = [_fake({"backend": "ngp", "scene": "cube", "seed": s}, v) for s, v in
+            enumerate((0.9, 0.7, 0.4))]
+    (row,) = summarise(runs, ("backend",))
+    assert row["iou"] == pytest.approx((0.9 + 0.7 + 0.4) / 3)
+    assert row["iou_sd"] == pytest.approx(math.sqrt(((0.9 - 2 / 3) ** 2 + (0.7 - 2 / 3) ** 2
+                                                     + (0.4 - 2 / 3) ** 2) / 2))
+    assert (row["failures"], row["runs"]) == (1, 3)
+    assert row["failure_ci"] == wilson_interval(1, 3)
+    assert row["janus"] is None
+
+
+def _key_times(out):
+    return {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/result.json")}
+
+
+@pytest.mark.slow
+def test_reduced_schedules_experiment_runs_reports_and_resumes(tmp_path, one_torch_thread):
+    out = tmp_path / "schedules"
+    kw = dict(seeds=1, steps=2, scenes=["cube"], eval_every=1, executor="local", progress=False)
+    results = run_experiment("schedules", out, **kw)
+    assert len(results) == 5
+    for r in results:
+        assert 0.0 <= r["metrics"]["iou"] <= 1.0
+        assert [p["step"] for p in r["curve"]] == [1, 2]  # scored along the way and at the end
+        assert r["curve"][-1]["iou"] == r["metrics"]["iou"]
+        assert r["parameters"] > 0 and r["s_per_step"] > 0
+    table = (out / "table.md").read_text()
+    for name in ("0.98", "0.75", "0.5", "0.25", "adaptive"):
+        assert f"| {name} |" in table
+    for png in ("quality_vs_time.png", "failure_rates.png", "convergence.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    before = _key_times(out)
+    (out / "runs" / "tmax0.5-cube-s0" / "result.json").unlink()  # as if killed mid-run
+    again = run_experiment("schedules", out, **kw)
+    after = _key_times(out)
+    assert len(again) == 5
+    redone = {k for k in after if after[k] != before.get(k)}
+    assert redone == {"tmax0.5-cube-s0"}  # finished runs were skipped
+    with pytest.raises(ValueError, match="another config"):
+        run_experiment("schedules", out, **{**kw, "steps": 3})
+    with pytest.raises(ValueError, match="holds experiment 'schedules'"):
+        run_experiment("methods", out, **kw)
+
+
+@pytest.mark.slow
+def test_methods_experiment_as_ray_tasks_every_backend(tmp_path):
+    """Each (method, backend) of the thesis's grid runs as a Ray task in its own worker."""
+    pytest.importorskip("ray")
+    out = tmp_path / "methods"
+    results = run_experiment(
+        "methods", out, seeds=1, steps=2, scenes=["cube"], workers=2, progress=False
+    )
+    got = {(r["labels"]["method"], r["labels"]["backend"]) for r in results}
+    assert got == set(experiments.METHOD_BACKENDS)
+    params = {(r["labels"]["method"], r["labels"]["backend"]): r["parameters"] for r in results}
+    assert params["dreamfusion", "tensorf"] != params["dreamfusion", "ngp"]
+    assert params["dreamfusion", "nerfacto"] > params["dreamfusion", "ngp"]  # + proposal nets
+    assert all(r["torch_threads"] == 1 and "rss_shared" not in r for r in results)
+    assert "| dreamfusion | nerfacto |" in (out / "table.md").read_text()
+
+
+def test_experiments_cli_bad_input_is_one_line(tmp_path, capsys):
+    code = cli.main(["experiments", "methods", "--out", str(tmp_path / "x"), "--seeds", "0"])
+    assert code == 2
+    assert "seeds must be in" in capsys.readouterr().err
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "mine.txt").write_text("keep")
+    code = cli.main(["experiments", "methods", "--out", str(tmp_path / "full"), "--steps", "1"])
+    assert code == 2 and "holds no experiment" in capsys.readouterr().err
+    assert (tmp_path / "full" / "mine.txt").read_text() == "keep"

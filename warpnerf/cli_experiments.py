@@ -1,0 +1,48 @@
+"""``warpnerf experiments NAME --out DIR``: run (or resume) one of ``experiments.EXPERIMENTS``."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(commands) -> None:
+    from warpnerf.experiments import EXPERIMENTS
+
+    exp = commands.add_parser(
+        "experiments",
+        help="the thesis's questions as run grids scored against ground truth (Ray tasks)",
+    )
+    exp.add_argument("name", choices=tuple(EXPERIMENTS), help="which experiment")
+    exp.add_argument("--out", required=True, help="experiment folder (re-run to resume)")
+    exp.add_argument("--seeds", type=int, help="seeds per cell (default: the experiment's)")
+    exp.add_argument("--steps", type=int, help="steps per run (default: the method's)")
+    exp.add_argument("--scenes", help="comma-separated catalogue ids (default: the experiment's)")
+    exp.add_argument("--eval-every", type=int, help="score every K steps (convergence curves)")
+    exp.add_argument("--executor", choices=("ray", "local"), default="ray")
+    exp.add_argument("--address", help="Ray cluster address (default: start a local one)")
+    exp.add_argument("--workers", type=int, help="CPUs of the local Ray cluster (default: all)")
+    exp.add_argument("--cpus-per-task", type=int, default=1, help="CPUs and torch threads per run")
+    exp.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from warpnerf.experiments import run_experiment
+
+    scenes = None
+    if args.scenes is not None:
+        scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    results = run_experiment(
+        args.name,
+        args.out,
+        seeds=args.seeds,
+        steps=args.steps,
+        scenes=scenes,
+        eval_every=args.eval_every,
+        executor=args.executor,
+        address=args.address,
+        workers=args.workers,
+        cpus_per_task=args.cpus_per_task,
+        progress=not args.quiet,
+    )
+    print(f"{len(results)} runs; wrote {args.out}/table.md, results.json and charts")
+    return 0

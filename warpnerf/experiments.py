@@ -1,0 +1,652 @@
+"""The thesis's questions as experiments: every run an independent task, on Ray or in process.
+
+Three experiments (``EXPERIMENTS``), each a grid of generation runs (``RunSpec``) scored by the
+benchmark protocol against the ground-truth catalogue:
+
+- ``methods`` (the thesis's Fig. 4.2 as a table): DreamFusion x {nerfacto, ngp, tensorf} and
+  Latent-NeRF x {nerfacto, ngp} on the five seed prompts and the five primitives.
+- ``schedules`` (Figs. 4.4-4.5): DreamFusion with the max t annealed 0.98 -> {0.98, 0.75, 0.5,
+  0.25}, plus the adaptive schedule (``sds.AdaptiveMaxT``), on banana and blue jay, with IoU
+  against step (evaluated every ``eval_every`` steps).
+- ``capacity``: one knob at a time from the defaults (hash-table size, levels, occupancy
+  resolution, TensoRF ranks); the knee is the smallest model within 1% of the best quality.
+
+``run_experiment`` writes into one folder: ``plan.json`` (every run's spec), ``runs/<key>/``
+(the run folder; ``result.json`` once it finished), then ``results.json`` (every finished run),
+``table.md`` and PNG charts (``report``). Finished runs are skipped when an experiment is run
+again, so an interrupted experiment resumes; an unfinished run starts again from step 0 (runs
+are minutes long; the unit of resumption is the run).
+
+Each run is a Ray task (``ray.remote(num_cpus=cpus_per_task, max_calls=1)``: a fresh worker
+process per run, so its peak RSS is its own) when ``executor="ray"``; ``ray.init()`` starts a
+local cluster by default, ``address`` joins an existing one (whose workers must have warpnerf
+installed). ``executor="local"`` runs them one after the other in this process (peak RSS is then
+the process's high-water mark, marked ``rss_shared``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from warpnerf import _checks
+
+#: Scene ids of the thesis's five prompts and of the five primitives.
+SEED_SCENES = ("pineapple", "frog", "banana", "castle", "bluejay")
+PRIMITIVES = ("cube", "sphere", "cylinder", "cone", "torus")
+#: The thesis's anneal targets of the max t (from 0.98), and the adaptive schedule.
+SCHEDULES = {
+    "0.98": "constant:0.98",
+    "0.75": "linear:0.98:0.75",
+    "0.5": "linear:0.98:0.5",
+    "0.25": "linear:0.98:0.25",
+    "adaptive": "adaptive:0.98:0.5",
+}
+#: (method, backend) pairs of the methods experiment (the thesis ran no Latent-NeRF TensoRF).
+METHOD_BACKENDS = (
+    ("dreamfusion", "nerfacto"),
+    ("dreamfusion", "ngp"),
+    ("dreamfusion", "tensorf"),
+    ("latent-nerf", "nerfacto"),
+    ("latent-nerf", "ngp"),
+)
+FAILURE_IOU = 0.5
+RESULT = "result.json"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of an experiment: a unique folder name, labels for tables, the run's config."""
+
+    key: str
+    labels: dict
+    config: dict
+    """``GenerateConfig.to_dict()``."""
+    eval_every: int | None = None
+    """Score the field every this many steps (the convergence curve); None: only at the end."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What an experiment runs (``--seeds``, ``--steps``, ``--scenes`` override the defaults)."""
+
+    seeds: int
+    steps: int | None
+    scenes: tuple[str, ...]
+    eval_every: int | None
+
+
+def _config(scene: str, method: str, seed: int, steps: int | None, backend: str = "ngp", **kw):
+    from warpnerf.catalogue import load_catalogue
+    from warpnerf.trainer import GenerateConfig
+
+    prompt = load_catalogue().scene(scene).prompt
+    return GenerateConfig(
+        prompt=prompt, method=method, seed=seed, steps=steps, backend=backend, **kw
+    )
+
+
+def _spec(key: str, labels: dict, config, eval_every=None) -> RunSpec:
+    return RunSpec(key, labels, config.to_dict(), eval_every)
+
+
+def methods_runs(plan: Plan) -> list[RunSpec]:
+    specs = []
+    for method, backend in METHOD_BACKENDS:
+        for scene in plan.scenes:
+            for seed in range(plan.seeds):
+                cfg = _config(scene, method, seed, plan.steps, backend)
+                labels = {"method": method, "backend": backend, "scene": scene, "seed": seed}
+                key = f"{method}-{backend}-{scene}-s{seed}"
+                specs.append(_spec(key, labels, cfg, plan.eval_every))
+    return specs
+
+
+def schedules_runs(plan: Plan) -> list[RunSpec]:
+    specs = []
+    for name, text in SCHEDULES.items():
+        for scene in plan.scenes:
+            for seed in range(plan.seeds):
+                cfg = _config(scene, "dreamfusion", seed, plan.steps, t_schedule=text)
+                labels = {"schedule": name, "scene": scene, "seed": seed}
+                specs.append(_spec(f"tmax{name}-{scene}-s{seed}", labels, cfg, plan.eval_every))
+    return specs
+
+
+def _capacity_variants() -> list[tuple[str, str, Callable]]:
+    """(knob, value, config transform) for the capacity sweep, one knob at a time."""
+
+    def table(k):
+        return lambda c: replace(
+            c, field=replace(c.field, encoding=replace(c.field.encoding, log2_hashmap_size=k))
+        )
+
+    def levels(n):
+        return lambda c: replace(
+            c, field=replace(c.field, encoding=replace(c.field.encoding, num_levels=n))
+        )
+
+    def occupancy(r):
+        return lambda c: replace(c, grid_resolution=r)
+
+    variants = [("log2_T", str(k), table(k)) for k in (12, 14, 16, 18, 19)]
+    variants += [("levels", str(n), levels(n)) for n in (4, 8, 12, 16)]
+    variants += [("occupancy", str(r), occupancy(r)) for r in (32, 64, 128)]
+    return variants
+
+
+def _tensorf_variants() -> list[tuple[str, str, Callable]]:
+    def ranks(d, a):
+        return lambda c: replace(
+            c, tensorf=replace(c.tensorf, density_rank=d, appearance_rank=a)
+        )
+
+    return [("ranks", f"{d}/{a}", ranks(d, a)) for d, a in ((4, 12), (8, 24), (16, 48), (24, 72))]
+
+
+def capacity_runs(plan: Plan, method: str = "latent-nerf") -> list[RunSpec]:
+    specs = []
+    sweeps = [("ngp", v) for v in _capacity_variants()]
+    sweeps += [("tensorf", v) for v in _tensorf_variants()]
+    for backend, (knob, value, change) in sweeps:
+        for scene in plan.scenes:
+            for seed in range(plan.seeds):
+                cfg = change(_config(scene, method, seed, plan.steps, backend))
+                labels = {
+                    "backend": backend,
+                    "knob": knob,
+                    "value": value,
+                    "scene": scene,
+                    "seed": seed,
+                }
+                key = f"{backend}-{knob}{value.replace('/', '-')}-{scene}-s{seed}"
+                specs.append(_spec(key, labels, cfg, plan.eval_every))
+    return specs
+
+
+#: name -> (build the specs, default plan, the labels that group runs in tables and charts)
+EXPERIMENTS: dict[str, tuple[Callable[[Plan], list[RunSpec]], Plan, tuple[str, ...]]] = {
+    "methods": (methods_runs, Plan(3, None, SEED_SCENES + PRIMITIVES, None), ("method", "backend")),
+    "schedules": (schedules_runs, Plan(5, None, ("banana", "bluejay"), 100), ("schedule",)),
+    "capacity": (
+        capacity_runs,
+        Plan(1, None, ("cube", "pineapple", "frog", "bluejay"), None),
+        ("backend", "knob", "value"),
+    ),
+}
+
+
+def plan_runs(
+    name: str,
+    *,
+    seeds: int | None = None,
+    steps: int | None = None,
+    scenes: Sequence[str] | None = None,
+    eval_every: int | None = None,
+) -> list[RunSpec]:
+    """The specs of experiment ``name`` (defaults from ``EXPERIMENTS``), checked up front."""
+    from warpnerf.catalogue import load_catalogue
+
+    if name not in EXPERIMENTS:
+        raise ValueError(f"experiment must be one of {tuple(EXPERIMENTS)}, got {name!r}")
+    build, default, _ = EXPERIMENTS[name]
+    if seeds is not None:
+        _checks.check_int("seeds", seeds, low=1, high=1000)
+    if steps is not None:
+        _checks.check_int("steps", steps, low=1)
+    if eval_every is not None:
+        _checks.check_int("eval_every", eval_every, low=1)
+    known = load_catalogue().ids
+    if scenes is not None:
+        scenes = tuple(scenes)
+        unknown = [s for s in scenes if s not in known]
+        if not scenes or unknown:
+            raise ValueError(f"scenes must be catalogue ids {known}, got {list(scenes)}")
+    plan = Plan(
+        seeds if seeds is not None else default.seeds,
+        steps if steps is not None else default.steps,
+        scenes if scenes is not None else default.scenes,
+        eval_every if eval_every is not None else default.eval_every,
+    )
+    return build(plan)
+
+
+# --------------------------------------------------------------------------- one run
+
+
+def execute_run(spec: dict, folder: str, threads: int = 1) -> dict:
+    """Train one run in ``folder`` (restarting an unfinished one), score it, write and return its
+    result (``RESULT``). ``wall_time_s`` is training plus the final scoring, ``train_time_s`` the
+    steps alone; the scoring along the way (``curve_eval_s``) is in neither. The body of every
+    task; imports inside so a Ray worker needs only the package."""
+    import resource
+
+    import torch
+
+    from warpnerf import outputs, run
+    from warpnerf.trainer import GenerateConfig
+
+    torch.set_num_threads(threads)
+    folder = Path(folder)
+    config = GenerateConfig.from_dict(spec["config"])
+    trainer, _ = run.prepare(config, folder, overwrite=True)
+    run._start_folder(folder, trainer, False, [])
+    eval_every = spec.get("eval_every")
+    curve, times = [], []
+    curve_s = 0.0  # scoring along the way is the experiment's cost, not the run's
+    start = time.perf_counter()
+    while trainer.step < config.steps:
+        t0 = time.perf_counter()
+        trainer.train_step()
+        times.append(time.perf_counter() - t0)
+        if eval_every and trainer.step % eval_every == 0 and trainer.step < config.steps:
+            t1 = time.perf_counter()
+            metrics = outputs.evaluate_trainer(trainer)["metrics"]
+            curve.append({"step": trainer.step, **_headline(metrics)})
+            curve_s += time.perf_counter() - t1
+    train_s = time.perf_counter() - start - curve_s
+    trainer.elapsed_s = train_s
+    trainer.save(folder / run.CHECKPOINT)
+    evaluation = outputs.evaluate_trainer(trainer)
+    metrics = evaluation["metrics"]
+    if eval_every:
+        curve.append({"step": trainer.step, **_headline(metrics)})
+    result = {
+        "key": spec["key"],
+        "labels": spec["labels"],
+        "scene": evaluation["scene"],
+        "metrics": _headline(metrics),
+        "failed": metrics["iou"] < FAILURE_IOU,
+        "train_time_s": round(train_s, 3),
+        "wall_time_s": round(time.perf_counter() - start - curve_s, 3),
+        "curve_eval_s": round(curve_s, 3),
+        "s_per_step": statistics.median(times[5:] or times),
+        "parameters": trainer.num_parameters(),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+        "torch_threads": torch.get_num_threads(),
+        "curve": curve,
+    }
+    from warpnerf.trainer import atomic_write_text
+
+    atomic_write_text(folder / RESULT, json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _headline(metrics: dict) -> dict:
+    return {k: metrics.get(k) for k in ("iou", "psnr", "janus", "floater", "albedo_error")}
+
+
+# --------------------------------------------------------------------------- the experiment
+
+
+def run_experiment(
+    name: str,
+    out: str | Path,
+    *,
+    seeds: int | None = None,
+    steps: int | None = None,
+    scenes: Sequence[str] | None = None,
+    eval_every: int | None = None,
+    executor: str = "ray",
+    address: str | None = None,
+    workers: int | None = None,
+    cpus_per_task: int = 1,
+    progress: bool = True,
+) -> list[dict]:
+    """Run (or resume) experiment ``name`` into ``out`` and write its report (module docstring).
+
+    Args:
+        workers: Ray CPUs of a local cluster (default: all cores); ignored with ``address``.
+        cpus_per_task: CPUs (and torch threads) of each run.
+
+    Returns:
+        The results of every run of the plan.
+    """
+    if executor not in ("ray", "local"):
+        raise ValueError(f"executor must be 'ray' or 'local', got {executor!r}")
+    _checks.check_int("cpus_per_task", cpus_per_task, low=1, high=256)
+    if workers is not None:
+        _checks.check_int("workers", workers, low=1, high=4096)
+    specs = plan_runs(name, seeds=seeds, steps=steps, scenes=scenes, eval_every=eval_every)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out {out} exists and is not a folder")
+    _check_plan(out, name, specs)
+    out.mkdir(parents=True, exist_ok=True)
+    plan_doc = {"experiment": name, "runs": [s.to_dict() for s in specs]}
+    (out / "plan.json").write_text(json.dumps(plan_doc, indent=1) + "\n")
+    todo = [s for s in specs if not (out / "runs" / s.key / RESULT).exists()]
+    errors: dict[str, str] = {}
+    if todo:
+        runner = _run_ray if executor == "ray" else _run_local
+        errors = runner(todo, out, address, workers, cpus_per_task, progress)
+    done = [s for s in specs if (out / "runs" / s.key / RESULT).exists()]
+    results = [_read_result(out / "runs" / s.key) for s in done]
+    if executor == "local":
+        for r in results:
+            r.setdefault("rss_shared", True)
+    if results:
+        report(name, results, out)
+    if errors:
+        first = next(iter(errors.items()))
+        raise RuntimeError(
+            f"{len(errors)} of {len(specs)} runs failed (the others are reported; re-run to retry "
+            f"them): {first[0]}: {first[1]}"
+        )
+    return results
+
+
+def _check_plan(out: Path, name: str, specs: list[RunSpec]) -> None:
+    """An existing experiment folder must hold the same experiment (its runs may differ in
+    number: a re-run with more seeds adds runs; a run whose config changed is refused)."""
+    path = out / "plan.json"
+    if not path.exists():
+        if out.exists() and any(out.iterdir()):
+            raise ValueError(f"out {out} is not empty and holds no experiment (plan.json)")
+        return
+    old = json.loads(path.read_text())
+    if old.get("experiment") != name:
+        raise ValueError(f"out {out} holds experiment {old.get('experiment')!r}, not {name!r}")
+    before = {r["key"]: r["config"] for r in old["runs"]}
+    changed = [
+        s.key
+        for s in specs
+        if s.key in before and before[s.key] != json.loads(json.dumps(s.config))
+    ]
+    if changed:
+        raise ValueError(
+            f"out {out} holds runs {changed[:3]} with another config (other --steps?): "
+            "use a new --out"
+        )
+
+
+def _read_result(folder: Path) -> dict:
+    return json.loads((folder / RESULT).read_text())
+
+
+def _bar(total: int, progress: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, disable=not progress, desc="runs")
+
+
+def _run_local(todo, out, address, workers, cpus_per_task, progress) -> dict[str, str]:
+    bar, errors = _bar(len(todo), progress), {}
+    for spec in todo:
+        try:
+            execute_run(spec.to_dict(), str(out / "runs" / spec.key), cpus_per_task)
+        except Exception as err:  # one bad run must not lose the others
+            errors[spec.key] = f"{type(err).__name__}: {err}"
+        bar.update(1)
+    bar.close()
+    return errors
+
+
+def _run_ray(todo, out, address, workers, cpus_per_task, progress) -> None:
+    import ray
+
+    started = False
+    if not ray.is_initialized():
+        kwargs = {"address": address} if address else {"num_cpus": workers}
+        ray.init(include_dashboard=False, log_to_driver=False, **kwargs)
+        started = True
+    try:
+        task = ray.remote(num_cpus=cpus_per_task, max_calls=1)(execute_run)
+        keys = {}
+        for s in todo:
+            ref = task.remote(s.to_dict(), str((out / "runs" / s.key).resolve()), cpus_per_task)
+            keys[ref] = s.key
+        pending, errors = list(keys), {}
+        bar = _bar(len(pending), progress)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            try:
+                ray.get(done[0])
+            except Exception as err:  # a task's error (or its worker's death) is that run's
+                errors[keys[done[0]]] = f"{type(err).__name__}: {err}"
+            bar.update(1)
+        bar.close()
+        return errors
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def wilson_interval(failures: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a proportion ``failures / n`` (n >= 1)."""
+    _checks.check_int("n", n, low=1)
+    _checks.check_int("failures", failures, low=0, high=n)
+    p = failures / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:
+    """Indices of the points (cost, quality) no other point beats: lower or equal cost and higher
+    or equal quality, one of them strictly. Sorted by cost."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], -points[i][1]))
+    front, best = [], -math.inf
+    for i in order:
+        if points[i][1] > best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def knee(rows: Sequence[dict], tolerance: float = 0.01) -> dict | None:
+    """The smallest model (``parameters``) whose ``iou`` is within ``tolerance`` (relative) of the
+    best ``iou`` among ``rows``; None for no rows."""
+    rows = [r for r in rows if r.get("iou") is not None]
+    if not rows:
+        return None
+    best = max(r["iou"] for r in rows)
+    good = [r for r in rows if r["iou"] >= best * (1 - tolerance)]
+    return min(good, key=lambda r: (r["parameters"], -r["iou"]))
+
+
+def _stats(values: Iterable[float | None]) -> tuple[float | None, float | None, int]:
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    if not vals:
+        return None, None, 0
+    spread = statistics.stdev(vals) if len(vals) > 1 else 0.0
+    return statistics.fmean(vals), spread, len(vals)
+
+
+def summarise(results: Sequence[dict], group_by: Sequence[str]) -> list[dict]:
+    """One row per group of runs (the labels ``group_by``): means and standard deviations of
+    the metrics and costs, the failure rate with its 95% interval, and the runs' count."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault(tuple(r["labels"][k] for k in group_by), []).append(r)
+    rows = []
+    for key, runs in groups.items():
+        row = dict(zip(group_by, key, strict=True))
+        for metric in ("iou", "psnr", "janus", "floater"):
+            mean, spread, _ = _stats(r["metrics"][metric] for r in runs)
+            row[metric], row[metric + "_sd"] = mean, spread
+        for cost in ("wall_time_s", "s_per_step", "parameters", "peak_rss_mb"):
+            row[cost] = _stats(r[cost] for r in runs)[0]
+        failures = sum(bool(r["failed"]) for r in runs)
+        row["runs"], row["failures"] = len(runs), failures
+        row["failure_rate"] = failures / len(runs)
+        row["failure_ci"] = wilson_interval(failures, len(runs))
+        rows.append(row)
+    return rows
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _fmt(value, sd=None, digits=3) -> str:
+    if value is None:
+        return "–"
+    text = f"{value:.{digits}f}"
+    return text if sd is None else f"{text} ± {sd:.{digits}f}"
+
+
+def markdown_table(rows: Sequence[dict], group_by: Sequence[str]) -> str:
+    head = list(group_by) + [
+        "IoU",
+        "PSNR",
+        "Janus",
+        "floater",
+        "fail (95% CI)",
+        "wall s",
+        "s/step",
+        "params",
+        "peak MB",
+        "runs",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lo, hi = r["failure_ci"]
+        cells = [str(r[k]) for k in group_by] + [
+            _fmt(r["iou"], r["iou_sd"]),
+            _fmt(r["psnr"], r["psnr_sd"], 2),
+            _fmt(r["janus"], digits=2),
+            _fmt(r["floater"]),
+            f"{r['failures']}/{r['runs']} ({lo:.2f}–{hi:.2f})",
+            _fmt(r["wall_time_s"], digits=0),
+            _fmt(r["s_per_step"]),
+            f"{int(r['parameters']):,}",
+            _fmt(r["peak_rss_mb"], digits=0),
+            str(r["runs"]),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def report(name: str, results: Sequence[dict], out: Path) -> dict:
+    """``results.json``, ``table.md`` (overall and per scene) and the charts of an experiment."""
+    out = Path(out)
+    group_by = EXPERIMENTS[name][2]
+    overall = summarise(results, group_by)
+    per_scene = summarise(results, ("scene", *group_by))
+    (out / "results.json").write_text(json.dumps(list(results), indent=1) + "\n")
+    text = [f"# Experiment `{name}`: {len(results)} runs\n", "## Overall\n"]
+    text.append(markdown_table(overall, group_by))
+    text += ["\n## Per scene\n", markdown_table(per_scene, ("scene", *group_by))]
+    extra = {}
+    if name == "capacity":
+        text.append("\n## Knee (smallest model within 1% of the best mean IoU)\n")
+        for backend in sorted({r["backend"] for r in overall}):
+            rows = [r for r in overall if r["backend"] == backend]
+            k = knee(rows)
+            if k is not None:
+                extra[backend] = {key: k[key] for key in ("knob", "value", "iou", "parameters")}
+                text.append(
+                    f"- {backend}: {k['knob']} = {k['value']} "
+                    f"(IoU {k['iou']:.3f}, {int(k['parameters']):,} parameters)\n"
+                )
+    (out / "table.md").write_text("".join(text))
+    charts = write_charts(name, results, overall, group_by, out)
+    return {"overall": overall, "per_scene": per_scene, "knee": extra, "charts": charts}
+
+
+def _label(row: dict, group_by: Sequence[str]) -> str:
+    return " / ".join(str(row[k]) for k in group_by)
+
+
+def write_charts(name, results, overall, group_by, out: Path) -> list[str]:
+    """Quality (IoU, PSNR) against wall time with the Pareto front, failure rates with 95%
+    intervals, and (when runs were scored along the way) IoU against step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, metric in zip(axes, ("iou", "psnr"), strict=True):
+        pts = [(r["wall_time_s"], r[metric]) for r in overall if r[metric] is not None]
+        rows = [r for r in overall if r[metric] is not None]
+        for r in rows:
+            ax.errorbar(
+                r["wall_time_s"], r[metric], yerr=r[metric + "_sd"] or 0, fmt="o", capsize=3
+            )
+            ax.annotate(_label(r, group_by), (r["wall_time_s"], r[metric]), fontsize=7)
+        front = pareto_front(pts)
+        if front:
+            ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=1,
+                    label="Pareto front")
+            ax.legend(fontsize=8)
+        ax.set_xlabel("wall time per run (s)")
+        ax.set_ylabel({"iou": "mean IoU", "psnr": "mean PSNR (dB)"}[metric])
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{name}: quality against time (mean ± sd over runs)")
+    fig.tight_layout()
+    fig.savefig(out / "quality_vs_time.png", dpi=110)
+    plt.close(fig)
+    written.append("quality_vs_time.png")
+
+    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(overall) + 2), 3.6))
+    labels = [_label(r, group_by) for r in overall]
+    rates = [r["failure_rate"] for r in overall]
+    lo = [r["failure_rate"] - r["failure_ci"][0] for r in overall]
+    hi = [r["failure_ci"][1] - r["failure_rate"] for r in overall]
+    ax.bar(range(len(rates)), rates, yerr=[lo, hi], capsize=4, color="tab:red", alpha=0.7)
+    ax.set_xticks(range(len(rates)), labels, rotation=30, ha="right", fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel(f"failure rate (IoU < {FAILURE_IOU})")
+    ax.set_title(f"{name}: failure rate with 95% Wilson intervals")
+    fig.tight_layout()
+    fig.savefig(out / "failure_rates.png", dpi=110)
+    plt.close(fig)
+    written.append("failure_rates.png")
+
+    if any(r.get("curve") for r in results):
+        scenes = sorted({r["labels"]["scene"] for r in results})
+        fig, axes = plt.subplots(1, len(scenes), figsize=(5 * len(scenes), 3.8), squeeze=False)
+        for ax, scene in zip(axes[0], scenes, strict=True):
+            groups: dict[str, list[list[dict]]] = {}
+            for r in results:
+                if r["labels"]["scene"] == scene and r.get("curve"):
+                    groups.setdefault(_label(r["labels"], group_by), []).append(r["curve"])
+            for label, curves in groups.items():
+                steps = sorted({p["step"] for c in curves for p in c})
+                means = [
+                    statistics.fmean(p["iou"] for c in curves for p in c if p["step"] == s)
+                    for s in steps
+                ]
+                ax.plot(steps, means, marker="o", ms=3, label=label)
+            ax.set_title(scene)
+            ax.set_xlabel("step")
+            ax.set_ylabel("mean IoU over seeds")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "convergence.png", dpi=110)
+        plt.close(fig)
+        written.append("convergence.png")
+
+    if name == "capacity":
+        fig, ax = plt.subplots(figsize=(6.5, 4.2))
+        for knob in sorted({r["knob"] for r in overall}):
+            rows = sorted((r for r in overall if r["knob"] == knob), key=lambda r: r["parameters"])
+            ax.plot([r["parameters"] for r in rows], [r["iou"] for r in rows], "o-", label=knob)
+            for r in rows:
+                ax.annotate(r["value"], (r["parameters"], r["iou"]), fontsize=7)
+        ax.set_xscale("log")
+        ax.set_xlabel("parameters")
+        ax.set_ylabel("mean IoU")
+        ax.set_title("capacity: quality against model size")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "capacity.png", dpi=110)
+        plt.close(fig)
+        written.append("capacity.png")
+    return written
