@@ -129,7 +129,8 @@ def test_parse_t_schedule_and_its_round_trips(text, want):
 
 @pytest.mark.parametrize(
     "text",
-    ["cosine", "", "linear", "constant:0.5:0.3", "linear:1:2:3:4:5", "linear:abc", "adaptive:1:2:3:4"],
+    ["cosine", "", "linear", "constant:0.5:0.3", "linear:1:2:3:4:5", "linear:abc",
+     "adaptive:1:2:3:4"],
 )
 def test_parse_t_schedule_lists_the_accepted_forms(text):
     with pytest.raises(ValueError, match="accepted: constant, constant:<value>, linear:<end>"):
