@@ -123,3 +123,18 @@ def test_resume_continues_exactly(prior, tmp_path, backend, one_torch_thread):
             mod_a.state_dict().items(), mod_b.state_dict().items(), strict=True
         ):
             torch.testing.assert_close(x, y, rtol=0, atol=1e-6, msg=name)
+
+
+@pytest.mark.slow
+def test_generate_command_takes_the_backend(tmp_path, capsys, one_torch_thread):
+    from warpnerf import cli
+
+    out = tmp_path / "run"
+    argv = ["generate", "a red cube", "--method", "latent-nerf", "--backend", "tensorf",
+            "--steps", "2", "--batch", "1", "--out", str(out), "--quiet"]
+    assert cli.main(argv) == 0
+    stored = json.loads((out / "config.json").read_text())
+    assert stored["backend"] == "tensorf" and stored["tensorf"]["head"] == "latent"
+    assert isinstance(load_run(out).field, TensoRFField)
+    code = cli.main(["generate", "a red cube", "--backend", "mipnerf"])
+    assert code == 2 and "invalid choice: 'mipnerf'" in capsys.readouterr().err
