@@ -128,6 +128,16 @@ def test_summarise_means_spreads_and_failure_rates():
     assert row["janus"] is None
 
 
+def test_identical_runs_are_trained_once():
+    specs = plan_runs("capacity", seeds=1, scenes=["cube"])
+    aliases = experiments._aliases(specs)
+    # the default model appears in the table-size, levels and occupancy sweeps
+    assert aliases == {
+        "ngp-levels12-cube-s0": "ngp-log2_T16-cube-s0",
+        "ngp-occupancy64-cube-s0": "ngp-log2_T16-cube-s0",
+    }
+
+
 def _key_times(out):
     return {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/result.json")}
 
@@ -150,6 +160,9 @@ def test_reduced_schedules_experiment_runs_reports_and_resumes(tmp_path, one_tor
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     before = _key_times(out)
     (out / "runs" / "tmax0.5-cube-s0" / "result.json").unlink()  # as if killed mid-run
+    partial, missing = experiments.report_finished(out)
+    assert (len(partial), missing) == (4, 1)
+    assert "| 0.5 |" not in (out / "table.md").read_text()
     again = run_experiment("schedules", out, **kw)
     after = _key_times(out)
     assert len(again) == 5

@@ -23,11 +23,20 @@ def add_parser(commands) -> None:
     exp.add_argument("--workers", type=int, help="CPUs of the local Ray cluster (default: all)")
     exp.add_argument("--cpus-per-task", type=int, default=1, help="CPUs and torch threads per run")
     exp.add_argument("--quiet", action="store_true", help="no progress bar")
+    exp.add_argument(
+        "--report-only",
+        action="store_true",
+        help="only (re)write the report of the runs finished so far; runs nothing",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from warpnerf.experiments import run_experiment
+    from warpnerf.experiments import report_finished, run_experiment
 
+    if args.report_only:
+        results, missing = report_finished(args.out)
+        print(f"reported {len(results)} finished runs ({missing} not finished) in {args.out}")
+        return 0
     scenes = None
     if args.scenes is not None:
         scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]

@@ -323,11 +323,15 @@ def run_experiment(
     out.mkdir(parents=True, exist_ok=True)
     plan_doc = {"experiment": name, "runs": [s.to_dict() for s in specs]}
     (out / "plan.json").write_text(json.dumps(plan_doc, indent=1) + "\n")
-    todo = [s for s in specs if not (out / "runs" / s.key / RESULT).exists()]
+    aliases = _aliases(specs)
+    todo = [
+        s for s in specs if s.key not in aliases and not (out / "runs" / s.key / RESULT).exists()
+    ]
     errors: dict[str, str] = {}
     if todo:
         runner = _run_ray if executor == "ray" else _run_local
         errors = runner(todo, out, address, workers, cpus_per_task, progress)
+    _fill_aliases(out, specs, aliases)
     done = [s for s in specs if (out / "runs" / s.key / RESULT).exists()]
     results = [_read_result(out / "runs" / s.key) for s in done]
     if executor == "local":
@@ -342,6 +346,49 @@ def run_experiment(
             f"them): {first[0]}: {first[1]}"
         )
     return results
+
+
+def _aliases(specs: Sequence[RunSpec]) -> dict[str, str]:
+    """Runs whose config (and scoring) equals an earlier run's -> that run's key. A run is
+    deterministic given its config, so e.g. the capacity sweep's default model, which every
+    knob's sweep contains, is trained once."""
+    first: dict[str, str] = {}
+    aliases = {}
+    for spec in specs:
+        ident = json.dumps([spec.config, spec.eval_every], sort_keys=True)
+        if ident in first:
+            aliases[spec.key] = first[ident]
+        else:
+            first[ident] = spec.key
+    return aliases
+
+
+def _fill_aliases(out: Path, specs: Sequence[RunSpec], aliases: dict[str, str]) -> None:
+    """Give every alias whose run finished that run's result, under its own key and labels."""
+    by_key = {s.key: s for s in specs}
+    for key, source in aliases.items():
+        src, dst = out / "runs" / source / RESULT, out / "runs" / key / RESULT
+        if src.exists() and not dst.exists():
+            result = json.loads(src.read_text())
+            result.update(key=key, labels=by_key[key].labels, same_run_as=source)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_text(json.dumps(result, indent=2) + "\n")
+
+
+def report_finished(out: str | Path) -> tuple[list[dict], int]:
+    """Report the runs of the experiment in ``out`` that have finished so far (while it is still
+    running, or after an interruption); returns (their results, the number still missing)."""
+    out = Path(out)
+    path = out / "plan.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{out} holds no experiment (no plan.json)")
+    plan_doc = json.loads(path.read_text())
+    keys = [r["key"] for r in plan_doc["runs"]]
+    done = [k for k in keys if (out / "runs" / k / RESULT).exists()]
+    results = [_read_result(out / "runs" / k) for k in done]
+    if results:
+        report(plan_doc["experiment"], results, out)
+    return results, len(keys) - len(done)
 
 
 def _check_plan(out: Path, name: str, specs: list[RunSpec]) -> None:
