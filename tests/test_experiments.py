@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from warpnerf import cli, experiments
@@ -168,6 +169,12 @@ def test_reduced_schedules_experiment_runs_reports_and_resumes(tmp_path, one_tor
     assert len(again) == 5
     redone = {k for k in after if after[k] != before.get(k)}
     assert redone == {"tmax0.5-cube-s0"}  # finished runs were skipped
+    from PIL import Image
+
+    gallery = Image.open(experiments.write_gallery(out))
+    assert gallery.size == (150 + 2 * 64, 16 + 6 * 64)  # truth + 5 schedules, 1 scene x 2 views
+    cell = np.asarray(gallery)[16 + 64 : 16 + 128, 150 : 150 + 64]  # the 0.98 run, front view
+    assert (cell < 250).any(axis=-1).mean() > 0.05  # something was drawn, not a blank cell
     with pytest.raises(ValueError, match="another config"):
         run_experiment("schedules", out, **{**kw, "steps": 3})
     with pytest.raises(ValueError, match="holds experiment 'schedules'"):

@@ -24,6 +24,11 @@ def add_parser(commands) -> None:
     exp.add_argument("--cpus-per-task", type=int, default=1, help="CPUs and torch threads per run")
     exp.add_argument("--quiet", action="store_true", help="no progress bar")
     exp.add_argument(
+        "--gallery",
+        action="store_true",
+        help="also draw gallery.png: every group x scene, front and back views of seed 0",
+    )
+    exp.add_argument(
         "--report-only",
         action="store_true",
         help="only (re)write the report of the runs finished so far; runs nothing",
@@ -31,11 +36,13 @@ def add_parser(commands) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from warpnerf.experiments import report_finished, run_experiment
+    from warpnerf.experiments import report_finished, run_experiment, write_gallery
 
     if args.report_only:
         results, missing = report_finished(args.out)
         print(f"reported {len(results)} finished runs ({missing} not finished) in {args.out}")
+        if args.gallery:
+            print(f"wrote {write_gallery(args.out)}")
         return 0
     scenes = None
     if args.scenes is not None:
@@ -54,4 +61,6 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     print(f"{len(results)} runs; wrote {args.out}/table.md, results.json and charts")
+    if args.gallery:
+        print(f"wrote {write_gallery(args.out)}")
     return 0

@@ -697,3 +697,71 @@ def write_charts(name, results, overall, group_by, out: Path) -> list[str]:
         plt.close(fig)
         written.append("capacity.png")
     return written
+
+
+# --------------------------------------------------------------------------- gallery
+
+
+def write_gallery(
+    out: str | Path,
+    *,
+    seed: int = 0,
+    azimuths: Sequence[float] = (0.0, 180.0),
+    resolution: int = 64,
+    with_truth: bool = True,
+) -> Path:
+    """``gallery.png``: one row per group of the experiment (its ``group_by`` labels), one cell
+    per scene holding seed ``seed``'s run seen from ``azimuths`` (front and back by default:
+    a second face shows in the back view), lit like the benchmark, and a first row of the
+    ground truth. Only finished runs with a checkpoint are drawn; missing cells stay blank."""
+    import torch
+    from PIL import Image, ImageDraw
+
+    from warpnerf import outputs, run
+    from warpnerf.cameras import Cameras
+    from warpnerf.catalogue import load_catalogue
+    from warpnerf.evaluate import ground_truth
+    from warpnerf.prior.interface import load_prior
+
+    out = Path(out)
+    plan_doc = json.loads((out / "plan.json").read_text())
+    group_by = EXPERIMENTS[plan_doc["experiment"]][2]
+    runs = [r for r in plan_doc["runs"] if r["labels"]["seed"] == seed]
+    scenes = list(dict.fromkeys(r["labels"]["scene"] for r in runs))
+    rows = list(dict.fromkeys(_label(r["labels"], group_by) for r in runs))
+    cams = Cameras(
+        torch.tensor(list(azimuths), dtype=torch.float32), 15.0, 2.3, 45.0, resolution=resolution
+    )
+    cell_w, cell_h, left, top = resolution * len(azimuths), resolution, 150, 16
+    names = (["ground truth"] if with_truth else []) + rows
+    canvas = Image.new("RGB", (left + cell_w * len(scenes), top + cell_h * len(names)), "white")
+    draw = ImageDraw.Draw(canvas)
+
+    def paste(images: torch.Tensor, r: int, c: int) -> None:
+        strip = torch.cat(list(images.clamp(0, 1)), dim=1)  # [H, n*W, 3]
+        pixels = (strip.numpy() * 255).round().astype("uint8")
+        canvas.paste(Image.fromarray(pixels), (left + c * cell_w, top + r * cell_h))
+
+    for c, scene in enumerate(scenes):
+        draw.text((left + c * cell_w + 2, 2), scene, fill="black")
+        if with_truth:
+            gt = ground_truth(load_catalogue().scene(scene), cams)
+            paste(gt.rgb, 0, c)
+    for r, name in enumerate(names):
+        draw.text((2, top + r * cell_h + cell_h // 2 - 6), name, fill="black")
+    prior = load_prior()
+    offset = 1 if with_truth else 0
+    for spec in runs:
+        folder = out / "runs" / spec["key"]
+        if not (folder / RESULT).exists():
+            continue
+        folder = out / "runs" / _read_result(folder).get("same_run_as", spec["key"])
+        if not (folder / run.CHECKPOINT).exists():
+            continue
+        trainer = run.load_run(folder, prior)
+        views = outputs.render_views(trainer, cams)
+        row = rows.index(_label(spec["labels"], group_by)) + offset
+        paste(views.rgb, row, scenes.index(spec["labels"]["scene"]))
+    path = out / "gallery.png"
+    canvas.save(path)
+    return path
