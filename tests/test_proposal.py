@@ -211,10 +211,15 @@ def test_march_layout_sorted_inside_the_box_and_reproducible():
         a, b = sampler.march(o, d, 0.01), sampler.march(o, d, 0.02)
     assert torch.equal(a.t_starts, b.t_starts)  # eval: midpoints, step_size ignored
     sampler.train()
-    with torch.no_grad():
-        c = sampler.march(o, d, 0.01, generator=torch.Generator().manual_seed(7))
-        e = sampler.march(o, d, 0.01, generator=torch.Generator().manual_seed(7))
+    c = sampler.march(o, d, 0.01, generator=torch.Generator().manual_seed(7))
+    e = sampler.march(o, d, 0.01, generator=torch.Generator().manual_seed(7))
     assert torch.equal(c.t_starts, e.t_starts) and not torch.equal(c.t_starts, a.t_starts)
+    # a render (no grad) in train mode: the midpoints, and the generator is not touched
+    gen = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        f = sampler.march(o, d, 0.01, generator=gen)
+    assert torch.equal(f.t_starts, a.t_starts)
+    assert torch.equal(gen.get_state(), torch.Generator().manual_seed(7).get_state())
 
 
 def test_losses_refer_to_the_last_grad_march():

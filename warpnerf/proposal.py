@@ -14,12 +14,14 @@ Sampling (``ProposalSampler.march``), per ray:
    density at the interval midpoints; the intervals' compositing weights (torch, with grad) make
    a histogram, and ``num_proposal_samples[l + 1]`` + 1 new edges (or ``num_field_samples`` + 1
    after the last level) are drawn from it by inverse CDF (``warpnerf.ops.proposal``, a Warp
-   kernel): stratified with jitter from the generator in ``train()`` mode, the strata's midpoints
-   in ``eval()`` mode. Each bin gets ``histogram_padding`` extra mass so the samples never leave
-   a region entirely. Before drawing, the weights are raised to nerfacto's annealing exponent
-   ``a(s) = k f / ((k - 1) f + 1)``, ``f = min(s / anneal_steps, 1)``, ``k = anneal_slope``, s
-   the step of the last ``update``: uniform sampling at step 0 (a = 0), the proposals from
-   ``anneal_steps`` on (a = 1).
+   kernel): stratified with jitter from the generator in ``train()`` mode with grad enabled (a
+   training step), the strata's midpoints otherwise (``eval()`` mode, or any render under
+   ``torch.no_grad``: evaluation, export and viewer renders are deterministic and never draw
+   from the run's generator). Each bin gets ``histogram_padding`` extra mass so the samples
+   never leave a region entirely. Before drawing, the weights are raised to nerfacto's
+   annealing exponent ``a(s) = k f / ((k - 1) f + 1)``, ``f = min(s / anneal_steps, 1)``,
+   ``k = anneal_slope``, s the step of the last ``update``: uniform sampling at step 0
+   (a = 0), the proposals from ``anneal_steps`` on (a = 1).
 3. The last edges are the field's samples: ``min(num_field_samples, max_samples)`` contiguous
    intervals per hitting ray, returned packed. ``step_size`` is ignored (the sample budget is
    fixed per ray, not per unit length).
@@ -341,7 +343,7 @@ class ProposalSampler(nn.Module):
         counts = torch.full((h,), n, dtype=torch.int32, device=edges.device)
         info = torch.stack([torch.arange(h, dtype=torch.int32, device=edges.device) * n, counts], 1)
         jitter = None
-        if self.training:
+        if self.training and torch.is_grad_enabled():  # renders (no_grad) draw nothing
             jitter = torch.rand(h * num_edges, generator=gen, device=edges.device)
         new, _ = ops.resample_intervals(
             edges[:, :-1].reshape(-1),
