@@ -1,4 +1,4 @@
-"""The run-folder commands of the CLI: generate, render, evaluate, export, fit.
+"""The run-folder commands of the CLI: generate, render, evaluate, export, fit, view.
 
 Every argument is checked, and the run folder read, before anything is written; files are
 written atomically, so a failing command leaves what the user had as it was.
@@ -25,6 +25,13 @@ def add_parsers(commands) -> None:
     gen = commands.add_parser("generate", help="text to 3D by score distillation (a run folder)")
     gen.add_argument("prompt", nargs="?", help='e.g. "a red cube" (omit with --resume)')
     gen.add_argument("--method", choices=METHODS, default="dreamfusion")
+    gen.add_argument(
+        "--backend",
+        choices=("ngp", "nerfacto", "tensorf"),
+        default="ngp",
+        help="NeRF representation: hash grid + occupancy grid (ngp), + proposal sampling "
+        "(nerfacto), or TensoRF's vector-matrix factors (tensorf)",
+    )
     gen.add_argument("--steps", type=int, help="optimizer steps (default: the config's)")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--out", help="run folder (default runs/<prompt>-<method>-s<seed>)")
@@ -36,6 +43,8 @@ def add_parsers(commands) -> None:
     gen.add_argument("--resume", action="store_true", help="continue the run in --out")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
+    gen.add_argument("--viewer", action="store_true", help="serve the web viewer while training")
+    _viewer_arguments(gen)
 
     render = commands.add_parser("render", help="render a run from cameras in a JSON file")
     render.add_argument("run", help="run folder")
@@ -60,6 +69,17 @@ def add_parsers(commands) -> None:
     fit.add_argument("--overwrite", action="store_true")
     fit.add_argument("--quiet", action="store_true")
 
+    view = commands.add_parser("view", help="open a run in the web viewer (viser)")
+    view.add_argument("run", help="run folder")
+    _viewer_arguments(view)
+
+
+def _viewer_arguments(parser) -> None:
+    parser.add_argument("--port", type=int, default=8080, help="viewer port (default 8080)")
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="viewer interface (default 127.0.0.1: this machine)"
+    )
+
 
 def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-") or "run"
@@ -69,6 +89,14 @@ def _generate(args) -> int:
     from warpnerf.run import generate, read_config
     from warpnerf.trainer import GenerateConfig
 
+    hook = None
+    if args.viewer:  # checked before the run starts
+        from warpnerf.viewer import TrainingViewer, ViewerConfig
+
+        hook = TrainingViewer(ViewerConfig(host=args.host, port=args.port))
+    elif args.port != 8080 or args.host != "127.0.0.1":
+        raise ValueError("--port and --host need --viewer")
+
     if args.resume:
         if not args.out:
             raise ValueError("--resume needs --out, the run folder to continue")
@@ -77,11 +105,18 @@ def _generate(args) -> int:
             raise ValueError(
                 f"--resume: {args.out} is a run of {stored.prompt!r}, not {args.prompt!r}"
             )
-        summary = generate(None, Path(args.out), resume=True, progress=not args.quiet)
+        if hook is not None:
+            hook.folder = Path(args.out)
+        summary = generate(None, Path(args.out), resume=True, progress=not args.quiet, hook=hook)
     else:
         if args.prompt is None or not args.prompt.strip():
             raise ValueError("prompt must be a non-empty string (or pass --resume --out DIR)")
-        options = {"method": args.method, "seed": args.seed, "prior": args.prior}
+        options = {
+            "method": args.method,
+            "seed": args.seed,
+            "prior": args.prior,
+            "backend": args.backend,
+        }
         for name, key in (
             ("steps", "steps"),
             ("t_schedule", "t_schedule"),
@@ -93,13 +128,36 @@ def _generate(args) -> int:
                 options[key] = getattr(args, name)
         config = GenerateConfig(prompt=args.prompt, **options)
         out = Path(args.out or f"runs/{_slug(args.prompt)}-{args.method}-s{args.seed}")
-        summary = generate(config, out, overwrite=args.overwrite, progress=not args.quiet)
+        progress = not args.quiet
+        if hook is not None:
+            hook.folder = out
+        summary = generate(config, out, overwrite=args.overwrite, progress=progress, hook=hook)
         args.out = str(out)
     metrics = summary.get("metrics") or {}
     line = f"wrote {args.out}: {summary['steps']} steps in {summary['wall_time_s']:.0f} s"
     if metrics:
         line += f", IoU {metrics['iou']:.3f}, PSNR {metrics['psnr']:.2f}"
-    print(line)
+    print(line, flush=True)
+    if hook is not None and hook.viewer is not None:
+        hook.viewer.finish_training()
+        print(f"viewer still at {hook.viewer.url} (Ctrl-C to stop)", flush=True)
+        hook.viewer.serve_forever()
+        hook.viewer.close()
+    return 0
+
+
+def _view(args) -> int:
+    from warpnerf.run import load_run
+    from warpnerf.viewer import Viewer, ViewerConfig, read_metrics
+
+    config = ViewerConfig(host=args.host, port=args.port)
+    trainer = load_run(Path(args.run))
+    viewer = Viewer(trainer, Path(args.run), config, training=False)
+    records = [r for r in read_metrics(Path(args.run)) if "loss" in r]
+    viewer.show_record(records[-1] if records else None)
+    print(f"viewing {args.run} at {viewer.url} (Ctrl-C to stop)", flush=True)
+    viewer.serve_forever()
+    viewer.close()
     return 0
 
 
@@ -236,6 +294,7 @@ HANDLERS = {
     "evaluate": _evaluate,
     "export": _export,
     "fit": _fit,
+    "view": _view,
 }
 
 

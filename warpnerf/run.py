@@ -110,15 +110,29 @@ def train(
     progress=True,
     stop_after=None,
     postfix=("loss", "t_max"),
+    hook=None,
 ):
     """Run the remaining steps, logging and checkpointing; ``stop_after`` (tests) stops after
     that many steps of this call as if killed, without a final checkpoint. ``postfix``: the
     record keys the progress bar shows (beside s/step). Serves ``warpnerf fit`` too. Returns
-    step times."""
+    step times.
+
+    ``hook(trainer, record, log)`` (the viewer, ``warpnerf.viewer``) runs on this thread once
+    before the first step (record None: set up only) and after every step, once its record is
+    logged and before that step's checkpoint: outside any step, so it may render, change the
+    trainer, save, or wait (pause); ``log(row)`` appends a line to metrics.jsonl. Its time is
+    not in the record's ``s_per_step``."""
     cfg = trainer.config
     times: list[float] = []
     bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not progress, desc=cfg.method)
     with open(Path(out) / METRICS, "a") as log:
+
+        def write(row: dict) -> None:
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+
+        if hook is not None:
+            hook(trainer, None, write)
         while trainer.step < cfg.steps:
             start = time.perf_counter()
             record = trainer.train_step()
@@ -127,10 +141,11 @@ def train(
             record["s_per_step"] = times[-1]
             bar.update(1)
             if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
-                log.write(json.dumps(record) + "\n")
-                log.flush()
+                write(record)
                 shown = {k: f"{record[k]:.3g}" for k in postfix}
                 bar.set_postfix(**shown, s_step=f"{statistics.median(times[-20:]):.3f}")
+            if hook is not None:
+                hook(trainer, record, write)
             if stop_after is not None and len(times) >= stop_after:
                 bar.close()
                 return times
@@ -155,16 +170,18 @@ def generate(
     prior=None,
     stop_after: int | None = None,
     artifacts: bool = True,
+    hook=None,
 ) -> dict | None:
     """Create (or resume) the run folder ``out`` and train it to the end (module docstring).
 
+    ``hook``: called between steps (``train``), e.g. ``warpnerf.viewer.Viewer.hook``.
     Returns the summary dict (None when ``stop_after`` stopped it early).
     """
     out = Path(out)
     trainer, metrics = prepare(config, out, resume=resume, overwrite=overwrite, prior=prior)
     _start_folder(out, trainer, resume, metrics)
     start = time.perf_counter()
-    times = train(trainer, out, metrics, progress=progress, stop_after=stop_after)
+    times = train(trainer, out, metrics, progress=progress, stop_after=stop_after, hook=hook)
     if stop_after is not None and trainer.step < trainer.config.steps:
         return None
     wall = time.perf_counter() - start

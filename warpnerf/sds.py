@@ -520,7 +520,7 @@ class OverriddenMaxT(MaxTSchedule):
         if not active:
             return current
         _, value, base_value = active[-1]
-        return min(1.0, max(0.0, value + current - base_value))
+        return min(1.0, max(0.0, value + (current - base_value)))  # exact while base is flat
 
     def observe(self, step: int, **stats) -> None:
         self.base.observe(step, **stats)
