@@ -138,3 +138,21 @@ def test_generate_command_takes_the_backend(tmp_path, capsys, one_torch_thread):
     assert isinstance(load_run(out).field, TensoRFField)
     code = cli.main(["generate", "a red cube", "--backend", "mipnerf"])
     assert code == 2 and "invalid choice: 'mipnerf'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("backend", ["nerfacto", "tensorf"])
+@pytest.mark.parametrize("method", ["dreamfusion", "latent-nerf"])
+def test_viewer_renders_every_mode_of_every_backend(prior, backend, method, one_torch_thread):
+    from warpnerf import viewer_render
+    from warpnerf.cameras import Cameras
+
+    trainer = Trainer(config(backend, method), prior)
+    trainer.train_step()
+    state = trainer.generator.get_state()
+    pose = viewer_render.ViewPose.from_camera(
+        Cameras(torch.tensor([30.0]), 15.0, 2.3, 45.0, resolution=32), 32, 32
+    )
+    for mode in viewer_render.view_modes(trainer):
+        image = viewer_render.render_view(trainer, pose, mode)
+        assert image.shape[:2] == (32, 32), mode
+    assert torch.equal(state, trainer.generator.get_state())  # renders draw nothing from the run
