@@ -207,3 +207,12 @@ def test_experiments_cli_bad_input_is_one_line(tmp_path, capsys):
     code = cli.main(["experiments", "methods", "--out", str(tmp_path / "full"), "--steps", "1"])
     assert code == 2 and "holds no experiment" in capsys.readouterr().err
     assert (tmp_path / "full" / "mine.txt").read_text() == "keep"
+
+
+def test_missing_optional_package_is_a_one_line_error(monkeypatch, tmp_path):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(ValueError, match=r"pip install 'warpnerf\[experiments\]'"):
+        run_experiment("methods", tmp_path / "x", seeds=1, steps=1, scenes=["cube"])
+    assert not (tmp_path / "x").exists()  # refused before anything was written

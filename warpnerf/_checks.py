@@ -102,3 +102,15 @@ def check_float(
         hi = "inf" if high is None else high
         raise ValueError(f"{name} must be in [{lo}, {hi}], got {value}")
     return value
+
+
+def require(module: str, extra: str):
+    """Import an optional dependency, or raise a one-line error naming the extra that has it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ValueError(
+            f"this needs the optional package {module!r}: pip install 'warpnerf[{extra}]'"
+        ) from None

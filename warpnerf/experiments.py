@@ -312,6 +312,9 @@ def run_experiment(
     """
     if executor not in ("ray", "local"):
         raise ValueError(f"executor must be 'ray' or 'local', got {executor!r}")
+    _checks.require("matplotlib", "experiments")  # before anything runs or is written
+    if executor == "ray":
+        _checks.require("ray", "experiments")
     _checks.check_int("cpus_per_task", cpus_per_task, low=1, high=256)
     if workers is not None:
         _checks.check_int("workers", workers, low=1, high=4096)
@@ -437,8 +440,8 @@ def _run_local(todo, out, address, workers, cpus_per_task, progress) -> dict[str
     return errors
 
 
-def _run_ray(todo, out, address, workers, cpus_per_task, progress) -> None:
-    import ray
+def _run_ray(todo, out, address, workers, cpus_per_task, progress) -> dict[str, str]:
+    ray = _checks.require("ray", "experiments")
 
     started = False
     if not ray.is_initialized():
@@ -610,8 +613,7 @@ def _label(row: dict, group_by: Sequence[str]) -> str:
 def write_charts(name, results, overall, group_by, out: Path) -> list[str]:
     """Quality (IoU, PSNR) against wall time with the Pareto front, failure rates with 95%
     intervals, and (when runs were scored along the way) IoU against step."""
-    import matplotlib
-
+    matplotlib = _checks.require("matplotlib", "experiments")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

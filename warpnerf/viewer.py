@@ -119,7 +119,7 @@ class Viewer:
     """
 
     def __init__(self, trainer, folder: Path, config: ViewerConfig | None = None, *, training):
-        import viser
+        viser = _checks.require("viser", "viewer")
 
         self.trainer, self.folder = trainer, Path(folder)
         self.config = cfg = config if config is not None else ViewerConfig()
