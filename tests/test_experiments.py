@@ -146,8 +146,9 @@ def _key_times(out):
 @pytest.mark.slow
 def test_reduced_schedules_experiment_runs_reports_and_resumes(tmp_path, one_torch_thread):
     out = tmp_path / "schedules"
-    kw = dict(seeds=1, steps=2, scenes=["cube"], eval_every=1, executor="local", progress=False)
+    kw = dict(seeds=1, steps=2, scenes=["cube"], eval_every=1, executor="inline", progress=False)
     results = run_experiment("schedules", out, **kw)
+    assert all(r["rss_shared"] for r in results)  # one process: its high-water mark
     assert len(results) == 5
     for r in results:
         assert 0.0 <= r["metrics"]["iou"] <= 1.0
@@ -164,11 +165,13 @@ def test_reduced_schedules_experiment_runs_reports_and_resumes(tmp_path, one_tor
     partial, missing = experiments.report_finished(out)
     assert (len(partial), missing) == (4, 1)
     assert "| 0.5 |" not in (out / "table.md").read_text()
-    again = run_experiment("schedules", out, **kw)
+    again = run_experiment("schedules", out, **{**kw, "executor": "local"})  # a process pool
     after = _key_times(out)
     assert len(again) == 5
     redone = {k for k in after if after[k] != before.get(k)}
     assert redone == {"tmax0.5-cube-s0"}  # finished runs were skipped
+    redo = next(r for r in again if r["key"] == "tmax0.5-cube-s0")
+    assert redo["rss_shared"] is False  # its own process
     from PIL import Image
 
     gallery = Image.open(experiments.write_gallery(out))
@@ -194,7 +197,7 @@ def test_methods_experiment_as_ray_tasks_every_backend(tmp_path):
     params = {(r["labels"]["method"], r["labels"]["backend"]): r["parameters"] for r in results}
     assert params["dreamfusion", "tensorf"] != params["dreamfusion", "ngp"]
     assert params["dreamfusion", "nerfacto"] > params["dreamfusion", "ngp"]  # + proposal nets
-    assert all(r["torch_threads"] == 1 and "rss_shared" not in r for r in results)
+    assert all(r["torch_threads"] == 1 and r["rss_shared"] is False for r in results)
     assert "| dreamfusion | nerfacto |" in (out / "table.md").read_text()
 
 

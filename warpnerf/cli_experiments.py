@@ -18,9 +18,16 @@ def add_parser(commands) -> None:
     exp.add_argument("--steps", type=int, help="steps per run (default: the method's)")
     exp.add_argument("--scenes", help="comma-separated catalogue ids (default: the experiment's)")
     exp.add_argument("--eval-every", type=int, help="score every K steps (convergence curves)")
-    exp.add_argument("--executor", choices=("ray", "local"), default="ray")
+    exp.add_argument(
+        "--executor",
+        choices=("ray", "local", "inline"),
+        default="ray",
+        help="ray tasks (default), a local process pool, or inline in this process",
+    )
     exp.add_argument("--address", help="Ray cluster address (default: start a local one)")
-    exp.add_argument("--workers", type=int, help="CPUs of the local Ray cluster (default: all)")
+    exp.add_argument(
+        "--workers", type=int, help="CPUs of the local Ray cluster (default: all) or pool size"
+    )
     exp.add_argument("--cpus-per-task", type=int, default=1, help="CPUs and torch threads per run")
     exp.add_argument("--quiet", action="store_true", help="no progress bar")
     exp.add_argument(

@@ -20,8 +20,9 @@ are minutes long; the unit of resumption is the run).
 Each run is a Ray task (``ray.remote(num_cpus=cpus_per_task, max_calls=1)``: a fresh worker
 process per run, so its peak RSS is its own) when ``executor="ray"``; ``ray.init()`` starts a
 local cluster by default, ``address`` joins an existing one (whose workers must have warpnerf
-installed). ``executor="local"`` runs them one after the other in this process (peak RSS is then
-the process's high-water mark, marked ``rss_shared``).
+installed). ``executor="local"`` runs them without Ray, in a pool of ``workers`` fresh processes
+(one per run as well); ``executor="inline"`` one after the other in this process (tests and
+debugging; peak RSS is then the process's high-water mark, marked ``rss_shared``).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ METHOD_BACKENDS = (
 )
 FAILURE_IOU = 0.5
 RESULT = "result.json"
+EXECUTORS = ("ray", "local", "inline")
 
 
 @dataclass(frozen=True)
@@ -222,11 +224,12 @@ def plan_runs(
 # --------------------------------------------------------------------------- one run
 
 
-def execute_run(spec: dict, folder: str, threads: int = 1) -> dict:
+def execute_run(spec: dict, folder: str, threads: int = 1, shared_process: bool = False) -> dict:
     """Train one run in ``folder`` (restarting an unfinished one), score it, write and return its
     result (``RESULT``). ``wall_time_s`` is training plus the final scoring, ``train_time_s`` the
     steps alone; the scoring along the way (``curve_eval_s``) is in neither. The body of every
-    task; imports inside so a Ray worker needs only the package."""
+    task; imports inside so a Ray worker needs only the package. ``shared_process``: the run
+    shares its process with others (``inline``), so its ``peak_rss_mb`` is not its own."""
     import resource
 
     import torch
@@ -271,6 +274,7 @@ def execute_run(spec: dict, folder: str, threads: int = 1) -> dict:
         "s_per_step": statistics.median(times[5:] or times),
         "parameters": trainer.num_parameters(),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+        "rss_shared": shared_process,
         "torch_threads": torch.get_num_threads(),
         "curve": curve,
     }
@@ -304,14 +308,16 @@ def run_experiment(
     """Run (or resume) experiment ``name`` into ``out`` and write its report (module docstring).
 
     Args:
-        workers: Ray CPUs of a local cluster (default: all cores); ignored with ``address``.
+        executor: one of ``EXECUTORS`` (module docstring).
+        workers: Ray CPUs of a local cluster (default: all cores; ignored with ``address``), or
+            the processes of the ``local`` pool (default 1).
         cpus_per_task: CPUs (and torch threads) of each run.
 
     Returns:
         The results of every run of the plan.
     """
-    if executor not in ("ray", "local"):
-        raise ValueError(f"executor must be 'ray' or 'local', got {executor!r}")
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {EXECUTORS}, got {executor!r}")
     _checks.require("matplotlib", "experiments")  # before anything runs or is written
     if executor == "ray":
         _checks.require("ray", "experiments")
@@ -332,14 +338,11 @@ def run_experiment(
     ]
     errors: dict[str, str] = {}
     if todo:
-        runner = _run_ray if executor == "ray" else _run_local
+        runner = {"ray": _run_ray, "local": _run_pool, "inline": _run_inline}[executor]
         errors = runner(todo, out, address, workers, cpus_per_task, progress)
     _fill_aliases(out, specs, aliases)
     done = [s for s in specs if (out / "runs" / s.key / RESULT).exists()]
     results = [_read_result(out / "runs" / s.key) for s in done]
-    if executor == "local":
-        for r in results:
-            r.setdefault("rss_shared", True)
     if results:
         report(name, results, out)
     if errors:
@@ -428,11 +431,37 @@ def _bar(total: int, progress: bool):
     return tqdm(total=total, disable=not progress, desc="runs")
 
 
-def _run_local(todo, out, address, workers, cpus_per_task, progress) -> dict[str, str]:
+def _run_pool(todo, out, address, workers, cpus_per_task, progress) -> dict[str, str]:
+    """Each run in a fresh spawned process (``max_tasks_per_child=1``), ``workers`` at a time."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    pool = ProcessPoolExecutor(
+        max_workers=workers or 1,
+        mp_context=multiprocessing.get_context("spawn"),
+        max_tasks_per_child=1,
+    )
+    bar, errors = _bar(len(todo), progress), {}
+    with pool:
+        futures = {
+            pool.submit(execute_run, s.to_dict(), str(out / "runs" / s.key), cpus_per_task): s.key
+            for s in todo
+        }
+        for future in as_completed(futures):
+            try:
+                future.result()
+            except Exception as err:  # a run's error (or its process's death) is that run's
+                errors[futures[future]] = f"{type(err).__name__}: {err}"
+            bar.update(1)
+    bar.close()
+    return errors
+
+
+def _run_inline(todo, out, address, workers, cpus_per_task, progress) -> dict[str, str]:
     bar, errors = _bar(len(todo), progress), {}
     for spec in todo:
         try:
-            execute_run(spec.to_dict(), str(out / "runs" / spec.key), cpus_per_task)
+            execute_run(spec.to_dict(), str(out / "runs" / spec.key), cpus_per_task, True)
         except Exception as err:  # one bad run must not lose the others
             errors[spec.key] = f"{type(err).__name__}: {err}"
         bar.update(1)
