@@ -139,6 +139,16 @@ def test_identical_runs_are_trained_once():
     }
 
 
+def test_saturation_formula():
+    import torch
+
+    rgb = torch.tensor([[[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.8, 0.4, 0.4], [0.0, 0.0, 0.0]]])
+    every = torch.ones(1, 4, dtype=torch.bool)
+    assert experiments.saturation(rgb, every) == pytest.approx((1.0 + 0.0 + 0.5 + 0.0) / 4)
+    assert experiments.saturation(rgb, torch.tensor([[True, False, False, False]])) == 1.0
+    assert experiments.saturation(rgb, torch.zeros(1, 4, dtype=torch.bool)) is None
+
+
 def _key_times(out):
     return {p.parent.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*/result.json")}
 
@@ -172,6 +182,10 @@ def test_reduced_schedules_experiment_runs_reports_and_resumes(tmp_path, one_tor
     assert redone == {"tmax0.5-cube-s0"}  # finished runs were skipped
     redo = next(r for r in again if r["key"] == "tmax0.5-cube-s0")
     assert redo["rss_shared"] is False  # its own process
+    colour = experiments.colour_report(out)
+    assert len(colour) == 5 and json.loads((out / "colour.json").read_text()) == colour
+    for row in colour:  # the red cube's truth is saturated; two steps from a grey blob are not
+        assert row["truth_saturation"] > 0.8 and row["ratio"] < 0.5
     from PIL import Image
 
     gallery = Image.open(experiments.write_gallery(out))

@@ -796,3 +796,50 @@ def write_gallery(
     path = out / "gallery.png"
     canvas.save(path)
     return path
+
+
+# --------------------------------------------------------------------------- colour
+
+
+def saturation(rgb, mask):
+    """Mean HSV saturation ``(max - min) / max`` of ``rgb`` [..., 3] over ``mask`` [...] (bool);
+    None when the mask is empty."""
+    import torch
+
+    hi, lo = rgb.amax(-1), rgb.amin(-1)
+    s = torch.where(hi > 1e-6, (hi - lo) / hi.clamp_min(1e-6), torch.zeros_like(hi))
+    return float(s[mask].mean()) if bool(mask.any()) else None
+
+
+def colour_report(out: str | Path) -> list[dict]:
+    """Per finished DreamFusion run: the mean saturation of its albedo against the ground
+    truth's, over the pixels that are foreground in both (the evaluation views); > 1 is more
+    saturated than the truth (the thesis saw oversaturated Instant-NGP colours). Written to
+    ``colour.json`` in ``out``; aliased runs are skipped."""
+    from warpnerf import outputs, run
+    from warpnerf.cameras import evaluation_cameras
+    from warpnerf.catalogue import load_catalogue
+    from warpnerf.evaluate import ground_truth
+    from warpnerf.prior.interface import load_prior
+
+    out = Path(out)
+    plan_doc = json.loads((out / "plan.json").read_text())
+    prior, cams, rows = load_prior(), evaluation_cameras(), []
+    for spec in plan_doc["runs"]:
+        folder = out / "runs" / spec["key"]
+        if spec["config"]["method"] != "dreamfusion" or not (folder / RESULT).exists():
+            continue
+        if "same_run_as" in _read_result(folder) or not (folder / run.CHECKPOINT).exists():
+            continue
+        trainer = run.load_run(folder, prior)
+        views = outputs.render_views(trainer, cams)
+        gt = ground_truth(load_catalogue().scene(spec["labels"]["scene"]), cams)
+        both = (gt.opacity > 0.5) & (views.opacity > 0.5)
+        op = views.opacity[..., None].clamp_min(1e-3)
+        albedo = ((views.albedo - (1 - op)) / op).clamp(0, 1)  # un-composite from white
+        ours, truth = saturation(albedo, both), saturation(gt.albedo, both)
+        ratio = None if ours is None or not truth else ours / truth
+        rows.append({"key": spec["key"], "labels": spec["labels"], "saturation": ours,
+                     "truth_saturation": truth, "ratio": ratio})
+    (out / "colour.json").write_text(json.dumps(rows, indent=1) + "\n")
+    return rows
