@@ -100,11 +100,15 @@ def _spec(key: str, labels: dict, config, eval_every=None) -> RunSpec:
     return RunSpec(key, labels, config.to_dict(), eval_every)
 
 
+# Plans are seed-major: every cell's seed 0 comes before any seed 1, so an experiment stopped
+# part way (and reported with --report-only) covers every cell evenly.
+
+
 def methods_runs(plan: Plan) -> list[RunSpec]:
     specs = []
-    for method, backend in METHOD_BACKENDS:
+    for seed in range(plan.seeds):
         for scene in plan.scenes:
-            for seed in range(plan.seeds):
+            for method, backend in METHOD_BACKENDS:
                 cfg = _config(scene, method, seed, plan.steps, backend)
                 labels = {"method": method, "backend": backend, "scene": scene, "seed": seed}
                 key = f"{method}-{backend}-{scene}-s{seed}"
@@ -114,9 +118,9 @@ def methods_runs(plan: Plan) -> list[RunSpec]:
 
 def schedules_runs(plan: Plan) -> list[RunSpec]:
     specs = []
-    for name, text in SCHEDULES.items():
+    for seed in range(plan.seeds):
         for scene in plan.scenes:
-            for seed in range(plan.seeds):
+            for name, text in SCHEDULES.items():
                 cfg = _config(scene, "dreamfusion", seed, plan.steps, t_schedule=text)
                 labels = {"schedule": name, "scene": scene, "seed": seed}
                 specs.append(_spec(f"tmax{name}-{scene}-s{seed}", labels, cfg, plan.eval_every))
@@ -158,9 +162,9 @@ def capacity_runs(plan: Plan, method: str = "latent-nerf") -> list[RunSpec]:
     specs = []
     sweeps = [("ngp", v) for v in _capacity_variants()]
     sweeps += [("tensorf", v) for v in _tensorf_variants()]
-    for backend, (knob, value, change) in sweeps:
+    for seed in range(plan.seeds):
         for scene in plan.scenes:
-            for seed in range(plan.seeds):
+            for backend, (knob, value, change) in sweeps:
                 cfg = change(_config(scene, method, seed, plan.steps, backend))
                 labels = {
                     "backend": backend,
