@@ -127,6 +127,10 @@ def test_summarise_means_spreads_and_failure_rates():
     assert (row["failures"], row["runs"]) == (1, 3)
     assert row["failure_ci"] == wilson_interval(1, 3)
     assert row["janus"] is None
+    assert row["peak_rss_mb"] == 500.0
+    for r in runs:
+        r["rss_shared"] = True  # inline runs: no peak memory of their own
+    assert summarise(runs, ("backend",))[0]["peak_rss_mb"] is None
 
 
 def test_identical_runs_are_trained_once():

@@ -560,8 +560,12 @@ def summarise(results: Sequence[dict], group_by: Sequence[str]) -> list[dict]:
         for metric in ("iou", "psnr", "janus", "floater"):
             mean, spread, _ = _stats(r["metrics"][metric] for r in runs)
             row[metric], row[metric + "_sd"] = mean, spread
-        for cost in ("wall_time_s", "s_per_step", "parameters", "peak_rss_mb"):
+        for cost in ("wall_time_s", "s_per_step", "parameters"):
             row[cost] = _stats(r[cost] for r in runs)[0]
+        # a run that shared its process (inline) has no peak memory of its own
+        row["peak_rss_mb"] = _stats(
+            r["peak_rss_mb"] for r in runs if not r.get("rss_shared", False)
+        )[0]
         failures = sum(bool(r["failed"]) for r in runs)
         row["runs"], row["failures"] = len(runs), failures
         row["failure_rate"] = failures / len(runs)
