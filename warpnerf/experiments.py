@@ -638,6 +638,19 @@ def report(name: str, results: Sequence[dict], out: Path) -> dict:
                     f"- {backend}: {k['knob']} = {k['value']} "
                     f"(IoU {k['iou']:.3f}, {int(k['parameters']):,} parameters)\n"
                 )
+        text.append("\n### Per scene (a scene may need less, or more, than the mean says)\n")
+        for scene in sorted({r["scene"] for r in per_scene}):
+            for backend in sorted({r["backend"] for r in per_scene}):
+                rows = [r for r in per_scene if r["scene"] == scene and r["backend"] == backend]
+                k = knee(rows)
+                if k is not None:
+                    extra.setdefault("per_scene", {})[f"{scene}/{backend}"] = {
+                        key: k[key] for key in ("knob", "value", "iou", "parameters")
+                    }
+                    text.append(
+                        f"- {scene}, {backend}: {k['knob']} = {k['value']} "
+                        f"(IoU {k['iou']:.3f}, {int(k['parameters']):,} parameters)\n"
+                    )
     (out / "table.md").write_text("".join(text))
     charts = write_charts(name, results, overall, group_by, out)
     return {"overall": overall, "per_scene": per_scene, "knee": extra, "charts": charts}
