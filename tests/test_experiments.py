@@ -241,7 +241,7 @@ def test_missing_optional_package_is_a_one_line_error(monkeypatch, tmp_path):
 
 def test_capacity_report_names_the_knee_overall_and_per_scene(tmp_path):
     runs = []
-    for scene, ious in (("cube", (0.60, 0.70, 0.80)), ("frog", (0.79, 0.795, 0.80))):
+    for scene, ious in (("cube", (0.60, 0.70, 0.80)), ("frog", (0.793, 0.795, 0.80))):
         for (value, params), iou in zip(((12, 1e5), (16, 1e6), (19, 1e7)), ious, strict=True):
             r = _fake({"backend": "ngp", "knob": "log2_T", "value": str(value), "scene": scene,
                        "seed": 0}, iou)
@@ -250,7 +250,7 @@ def test_capacity_report_names_the_knee_overall_and_per_scene(tmp_path):
     knees = experiments.report("capacity", runs, tmp_path)["knee"]
     assert knees["ngp"]["value"] == "19"  # mean 0.80 at 2^19; 0.7475 at 2^16 is not within 1%
     assert knees["per_scene"]["cube/ngp"]["value"] == "19"
-    assert knees["per_scene"]["frog/ngp"]["value"] == "12"  # 0.79 is within 1% of 0.80
+    assert knees["per_scene"]["frog/ngp"]["value"] == "12"  # 0.793 is within 1% of 0.80
     table = (tmp_path / "table.md").read_text()
     assert "- frog, ngp: log2_T = 12" in table
     assert (tmp_path / "capacity.png").exists()
