@@ -253,4 +253,6 @@ def test_capacity_report_names_the_knee_overall_and_per_scene(tmp_path):
     assert knees["per_scene"]["frog/ngp"]["value"] == "12"  # 0.793 is within 1% of 0.80
     table = (tmp_path / "table.md").read_text()
     assert "- frog, ngp: log2_T = 12" in table
+    assert "| backend | knob | value | cube | frog |" in table  # the IoU pivot
+    assert "| ngp | log2_T | 19 | 0.800 | 0.800 |" in table
     assert (tmp_path / "capacity.png").exists()

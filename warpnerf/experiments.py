@@ -616,6 +616,20 @@ def markdown_table(rows: Sequence[dict], group_by: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def pivot_table(per_scene: Sequence[dict], group_by: Sequence[str], metric: str = "iou") -> str:
+    """Markdown: one row per group, one column per scene, the mean ``metric`` in each cell."""
+    scenes = list(dict.fromkeys(r["scene"] for r in per_scene))
+    groups = list(dict.fromkeys(tuple(r[k] for k in group_by) for r in per_scene))
+    cell = {(tuple(r[k] for k in group_by), r["scene"]): r[metric] for r in per_scene}
+    digits = 2 if metric == "psnr" else 3
+    head = "| " + " | ".join([*group_by, *scenes]) + " |"
+    lines = [head, "|" + "---|" * (len(group_by) + len(scenes))]
+    for g in groups:
+        values = [_fmt(cell.get((g, s)), digits=digits) for s in scenes]
+        lines.append("| " + " | ".join([*map(str, g), *values]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def report(name: str, results: Sequence[dict], out: Path) -> dict:
     """``results.json``, ``table.md`` (overall and per scene) and the charts of an experiment."""
     out = Path(out)
@@ -625,6 +639,14 @@ def report(name: str, results: Sequence[dict], out: Path) -> dict:
     (out / "results.json").write_text(json.dumps(list(results), indent=1) + "\n")
     text = [f"# Experiment `{name}`: {len(results)} runs\n", "## Overall\n"]
     text.append(markdown_table(overall, group_by))
+    pivots = (
+        ("iou", "Mean IoU"),
+        ("psnr", "Mean PSNR (dB)"),
+        ("janus", "Janus"),
+        ("floater", "Floater score"),
+    )
+    for metric, title in pivots:
+        text += [f"\n## {title} by scene\n", pivot_table(per_scene, group_by, metric)]
     text += ["\n## Per scene\n", markdown_table(per_scene, ("scene", *group_by))]
     extra = {}
     if name == "capacity":
