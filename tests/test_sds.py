@@ -172,40 +172,55 @@ def _feed(schedule, fractions, start=0, every=16, total=400):
 
 
 def test_adaptive_schedule_waits_for_the_geometry_to_settle_then_anneals():
-    s = AdaptiveMaxT(start=0.98, end=0.5, duration=0.25, tolerance=0.02, patience=3)
-    _feed(s, [1.0, 0.6, 0.4, 0.3, 0.2])  # shrinking fast: never calm
+    s = AdaptiveMaxT(start=0.98, end=0.5, duration=0.25, tolerance=0.02, window=2, patience=2,
+                     earliest=0.1)
+    _feed(s, [0.10, 0.12, 0.15, 0.18, 0.20])  # growing: never calm over two readings
     assert s.settled_at is None and s.calm == 0
     assert s.t_max(80, 400) == 0.98 and s.t_max(400, 400) == 0.98  # unsettled: stays high
-    _feed(s, [0.2, 0.201, 0.2005, 0.2, 0.2], start=80)
-    # read at 80, 96, 112: calm three times in a row (changes <= 2%) -> settled at 112
+    # a slow drift (1% a reading) is calm over a window of two readings only while it is < 2%
+    _feed(s, [0.201, 0.2015, 0.2018, 0.2019], start=80)
+    # readings at 80..128: 0.201 vs 0.18 (12%: no), 0.2015 vs 0.20 (0.75%: calm 1),
+    # 0.2018 vs 0.201 (0.4%: calm 2 -> settled at 112)
     assert s.settled_at == 112
+    assert s.history[-1] == 0.2018  # nothing is read once settled
     assert s.t_max(112, 400) == 0.98
     assert s.t_max(112 + 50, 400) == pytest.approx(0.98 - 0.5 * 0.48)
     assert s.t_max(112 + 100, 400) == pytest.approx(0.5)
     assert s.t_max(400, 400) == pytest.approx(0.5)
-    settled = s.settled_at
     _feed(s, [0.9, 0.1], start=160)  # once settled it stays settled
-    assert s.settled_at == settled
+    assert s.settled_at == 112
+
+
+def test_adaptive_schedule_neighbours_are_not_enough():
+    """A fraction that creeps by 1.5% a reading looks calm to neighbouring readings but not
+    over the window (four readings: about 6%): the first version's failure."""
+    creep = [0.1 * 1.015**k for k in range(20)]
+    s = AdaptiveMaxT(tolerance=0.03, window=4, patience=2, earliest=0.0)
+    _feed(s, creep)
+    assert s.settled_at is None
+    neighbours = AdaptiveMaxT(tolerance=0.03, window=1, patience=2, earliest=0.0)
+    _feed(neighbours, creep)
+    assert neighbours.settled_at == 2 * 16
 
 
 def test_adaptive_schedule_respects_earliest_and_resets_on_a_jump():
-    s = AdaptiveMaxT(patience=2, earliest=0.5)
+    s = AdaptiveMaxT(window=1, patience=2, earliest=0.5)
     _feed(s, [0.5, 0.5, 0.5, 0.5], total=200)  # calm, but before step 100
     assert s.settled_at is None and s.calm == 3
-    s2 = AdaptiveMaxT(patience=2)
+    s2 = AdaptiveMaxT(window=1, patience=2, earliest=0.1)
     _feed(s2, [0.5, 0.5, 0.9, 0.9, 0.9])
-    assert s2.settled_at == 4 * 16  # the jump at k=2 reset the calm count
+    assert s2.settled_at == 4 * 16  # the jump at the third reading reset the calm count
 
 
 def test_adaptive_schedule_state_survives_a_checkpoint():
-    s = AdaptiveMaxT(patience=2)
+    s = AdaptiveMaxT(window=2, patience=2, earliest=0.1)
     _feed(s, [0.5, 0.49, 0.4])
     config = json.loads(json.dumps(s.to_config()))
     back = schedule_from_config(config)
-    assert back == s and back.calm == s.calm and back.last == s.last
-    _feed(s, [0.4, 0.4], start=48)
-    _feed(back, [0.4, 0.4], start=48)
-    assert s.settled_at == back.settled_at == 64
+    assert back == s and back.calm == s.calm and back.history == s.history
+    _feed(s, [0.4, 0.4, 0.4], start=48)
+    _feed(back, [0.4, 0.4, 0.4], start=48)
+    assert s.settled_at == back.settled_at == 80
 
 
 def test_adaptive_schedule_rejects_bad_values():

@@ -249,7 +249,8 @@ def test_override_continues_the_schedule_from_the_value_set():
     assert back == o and [back.t_max(s, 100) for s in range(101)] == [
         o.t_max(s, 100) for s in range(101)
     ]
-    adaptive = sds.override_t_max(sds.AdaptiveMaxT(every=1, patience=1, earliest=0.0), 0, 0.6, 100)
+    base = sds.AdaptiveMaxT(every=1, window=1, patience=1, earliest=0.0)
+    adaptive = sds.override_t_max(base, 0, 0.6, 100)
     for step in range(3):  # the base keeps detecting under the override: settles at step 1
         adaptive.observe(step, occupied=0.3, total_steps=100)
     restored = sds.schedule_from_config(json.loads(json.dumps(adaptive.to_config())))

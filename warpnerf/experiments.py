@@ -393,7 +393,9 @@ def report_finished(out: str | Path) -> tuple[list[dict], int]:
     if not path.exists():
         raise FileNotFoundError(f"{out} holds no experiment (no plan.json)")
     plan_doc = json.loads(path.read_text())
-    keys = [r["key"] for r in plan_doc["runs"]]
+    specs = [RunSpec(**r) for r in plan_doc["runs"]]
+    _fill_aliases(out, specs, _aliases(specs))
+    keys = [s.key for s in specs]
     done = [k for k in keys if (out / "runs" / k / RESULT).exists()]
     results = [_read_result(out / "runs" / k) for k in done]
     if results:

@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import NamedTuple
 
 import torch
@@ -188,26 +188,32 @@ class AdaptiveMaxT(MaxTSchedule):
     The thesis proposed lowering the max t by hand, in its viewer, once the geometry stops
     changing; this does it from the run itself, without ground truth. The trainer reports the
     occupancy grid's occupied fraction after every step (``observe(step, occupied=...)``); it is
-    read every ``every`` steps (the grid's update period). An observation is *calm* when the
-    fraction moved by at most ``tolerance`` (relative) since the previous one; after
-    ``patience`` calm observations in a row, and not before fraction ``earliest`` of training,
+    read every ``every`` steps (the grid's update period) and kept for the last ``window``
+    readings. A reading is *calm* when the fraction moved by at most ``tolerance`` (relative)
+    since the reading ``window`` readings before (64 steps by default: the fraction drifts by a
+    little every update while the shape still grows, so neighbouring readings are no test);
+    after ``patience`` calm readings in a row, and not before fraction ``earliest`` of training,
     the geometry counts as settled at that step (``settled_at``) and the anneal begins.
     ``duration`` and ``earliest`` are fractions of the run's steps.
 
-    It is stateful: ``settled_at``, ``last`` (the last observed fraction) and ``calm`` are
-    fields, so ``to_config`` / ``schedule_from_config`` carry a run's state through a
-    checkpoint.
+    The first version compared neighbouring readings (16 steps apart) from 10% of the run on;
+    in all six runs of the schedules experiment it fired at step 48, the first step allowed,
+    while the initial blob still held the fraction still (docs/results.md).
+
+    It is stateful: ``settled_at``, ``history`` (the last readings) and ``calm`` are fields, so
+    ``to_config`` / ``schedule_from_config`` carry a run's state through a checkpoint.
     """
 
     start: float = 0.98
     end: float = 0.5
     duration: float = 0.3
-    tolerance: float = 0.02
-    patience: int = 3
+    tolerance: float = 0.03
+    window: int = 4
+    patience: int = 2
     every: int = 16
-    earliest: float = 0.1
+    earliest: float = 0.25
     settled_at: int | None = None
-    last: float | None = None
+    history: list = field(default_factory=list)
     calm: int = 0
     kind = "adaptive"
 
@@ -216,9 +222,11 @@ class AdaptiveMaxT(MaxTSchedule):
             value = check_float(name, getattr(self, name), low=0.0, high=1.0)
             object.__setattr__(self, name, value)
         self.tolerance = check_float("tolerance", self.tolerance, low=0.0)
+        self.window = check_int("window", self.window, low=1)
         self.patience = check_int("patience", self.patience, low=1)
         self.every = check_int("every", self.every, low=1)
         self.calm = check_int("calm", self.calm, low=0)
+        self.history = [float(v) for v in self.history][-(self.window + 1) :]
         if self.settled_at is not None:
             self.settled_at = check_int("settled_at", self.settled_at, low=0)
 
@@ -236,11 +244,11 @@ class AdaptiveMaxT(MaxTSchedule):
         occupied = stats.get("occupied")
         if self.settled_at is not None or occupied is None or step % self.every:
             return
-        occupied = float(occupied)
-        if self.last is not None:
-            change = abs(occupied - self.last) / max(self.last, 1e-6)
+        self.history = [*self.history, float(occupied)][-(self.window + 1) :]
+        if len(self.history) > self.window:
+            before = self.history[0]
+            change = abs(self.history[-1] - before) / max(before, 1e-6)
             self.calm = self.calm + 1 if change <= self.tolerance else 0
-        self.last = occupied
         total = stats.get("total_steps")
         early = total is not None and step < self.earliest * total
         if self.calm >= self.patience and not early:
