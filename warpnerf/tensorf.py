@@ -57,10 +57,12 @@ class TensoRFConfig:
 
     resolution: int = 128
     """N, grid cells per axis of every plane and line (N + 1 vertices), in [1, 1024]."""
-    density_rank: int = 16
-    """R_d, rank of each density component (TensoRF: 16)."""
-    appearance_rank: int = 48
-    """R_a, rank of each appearance component (TensoRF: 48)."""
+    density_rank: int = 4
+    """R_d, rank of each density component (TensoRF: 16). 4 is the knee of the capacity sweep
+    (docs/results.md: Latent-NeRF on the cube and the frog, mean IoU 0.81 at ranks 4/12 against
+    0.76 at 16/48, with a quarter of the parameters)."""
+    appearance_rank: int = 12
+    """R_a, rank of each appearance component (TensoRF: 48; 12 with ``density_rank`` 4)."""
     appearance_dim: int = 27
     """Output width of the basis matrix, the head MLP's input (TensoRF: 27)."""
     hidden: int = 64
