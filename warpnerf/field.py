@@ -56,6 +56,29 @@ def trunc_exp(x: torch.Tensor) -> torch.Tensor:
     return _TruncExp.apply(x)
 
 
+def density_blob(points: torch.Tensor, density: float, radius: float) -> torch.Tensor:
+    """[M] Magic3D's linear blob ``density * (1 - |x| / radius)``, the pre-activation offset that
+    starts every field (and nerfacto's proposals) from a ball at the centre; zeros for 0."""
+    if density == 0.0:
+        return torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
+    return density * (1.0 - torch.linalg.vector_norm(points, dim=-1) / radius)
+
+
+def check_head_and_density(cfg) -> None:
+    """The checks every field config shares: ``head``, ``latent_channels``,
+    ``density_activation``, ``blob_density`` and ``blob_radius``."""
+    if cfg.head not in HEADS:
+        raise ValueError(f"head must be one of {HEADS}, got {cfg.head!r}")
+    _checks.check_int("latent_channels", cfg.latent_channels, low=1, high=64)
+    if cfg.density_activation not in DENSITY_ACTIVATIONS:
+        raise ValueError(
+            f"density_activation must be one of {DENSITY_ACTIVATIONS}, "
+            f"got {cfg.density_activation!r}"
+        )
+    _checks.check_float("blob_density", cfg.blob_density, low=0.0)
+    _checks.check_float("blob_radius", cfg.blob_radius, positive=True)
+
+
 @dataclass(frozen=True)
 class FieldConfig:
     """Hyper-parameters of ``NeRFField`` (all validated on construction)."""
@@ -88,18 +111,9 @@ class FieldConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.encoding, HashGridConfig):
             raise TypeError(f"encoding must be a HashGridConfig, got {type(self.encoding)}")
-        if self.head not in HEADS:
-            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
-        if self.density_activation not in DENSITY_ACTIVATIONS:
-            raise ValueError(
-                f"density_activation must be one of {DENSITY_ACTIVATIONS}, "
-                f"got {self.density_activation!r}"
-            )
-        _checks.check_int("latent_channels", self.latent_channels, low=1, high=64)
+        check_head_and_density(self)
         _checks.check_int("hidden", self.hidden, low=1, high=4096)
         _checks.check_int("layers", self.layers, low=1, high=16)
-        _checks.check_float("blob_density", self.blob_density, low=0.0)
-        _checks.check_float("blob_radius", self.blob_radius, positive=True)
         if len(self.aabb) != 6 or any(self.aabb[i] >= self.aabb[i + 3] for i in range(3)):
             raise ValueError(f"aabb must be (x0, y0, z0, x1, y1, z1) with x0 < x1, got {self.aabb}")
 
@@ -155,11 +169,7 @@ class NeRFField(nn.Module):
 
     def blob(self, points: torch.Tensor) -> torch.Tensor:
         """[M] the density blob's pre-activation offset at world points [M, 3]."""
-        cfg = self.config
-        if cfg.blob_density == 0.0:
-            return torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
-        r = torch.linalg.vector_norm(points, dim=-1)
-        return cfg.blob_density * (1.0 - r / cfg.blob_radius)
+        return density_blob(points, self.config.blob_density, self.config.blob_radius)
 
     def _raw(self, points: torch.Tensor) -> torch.Tensor:
         _checks.check_tensor("points", points, shape=[None, 3], dtypes=[torch.float32])

@@ -61,6 +61,7 @@ import torch
 from torch import nn
 
 from warpnerf import _checks
+from warpnerf.field import density_blob
 from warpnerf.ops import marching
 from warpnerf.ops import proposal as ops
 from warpnerf.ops.hash_encoding import HashEncoding, HashGridConfig
@@ -197,8 +198,7 @@ class ProposalNetwork(nn.Module):
             raw = self.mlp(features)[:, 0]
         cfg = self.config
         if cfg.blob_density:
-            r = torch.linalg.vector_norm(points, dim=-1)
-            raw = raw + cfg.blob_density * (1.0 - r / cfg.blob_radius)
+            raw = raw + density_blob(points, cfg.blob_density, cfg.blob_radius)
         return nn.functional.softplus(raw)
 
 

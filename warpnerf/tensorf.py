@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from warpnerf import _checks
-from warpnerf.field import DENSITY_ACTIVATIONS, HEADS, trunc_exp
+from warpnerf.field import check_head_and_density, density_blob, trunc_exp
 from warpnerf.ops.tensorf import init_vm_factors, vm_sample
 
 
@@ -92,16 +92,7 @@ class TensoRFConfig:
         _checks.check_int("appearance_rank", self.appearance_rank, low=1, high=512)
         _checks.check_int("appearance_dim", self.appearance_dim, low=1, high=4096)
         _checks.check_int("hidden", self.hidden, low=1, high=4096)
-        if self.head not in HEADS:
-            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
-        _checks.check_int("latent_channels", self.latent_channels, low=1, high=64)
-        if self.density_activation not in DENSITY_ACTIVATIONS:
-            raise ValueError(
-                f"density_activation must be one of {DENSITY_ACTIVATIONS}, "
-                f"got {self.density_activation!r}"
-            )
-        _checks.check_float("blob_density", self.blob_density, low=0.0)
-        _checks.check_float("blob_radius", self.blob_radius, positive=True)
+        check_head_and_density(self)
         _checks.check_float("density_shift", self.density_shift)
         _checks.check_float("init_scale", self.init_scale, positive=True)
         if (
@@ -196,11 +187,7 @@ class TensoRFField(nn.Module):
     # ------------------------------------------------------------------ evaluation
     def blob(self, points: torch.Tensor) -> torch.Tensor:
         """[M] the density blob's pre-activation offset at world points [M, 3]."""
-        cfg = self.config
-        if cfg.blob_density == 0.0:
-            return torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
-        r = torch.linalg.vector_norm(points, dim=-1)
-        return cfg.blob_density * (1.0 - r / cfg.blob_radius)
+        return density_blob(points, self.config.blob_density, self.config.blob_radius)
 
     def _unit(self, points: torch.Tensor) -> torch.Tensor:
         _checks.check_tensor("points", points, shape=[None, 3], dtypes=[torch.float32])
