@@ -254,6 +254,25 @@ def test_two_threads_equal_one_thread_exactly(device):
         assert torch.equal(one, two)
 
 
+@pytest.mark.parametrize("levels", [1, 2, 3, 4, 5, 6])
+def test_level_pairs_equal_single_level_launches_exactly(device, levels):
+    """The forward's pair kernel (and the trailing single level of an odd L) gives the bits of
+    one ``encode_level`` launch per level written into a contiguous [N, L * F] output."""
+    config = _cfg(levels, 10, 4, 90)  # N from 4 up: dense and hashed levels both
+    positions, table = _inputs(config, 777, device, seed=levels)
+    want = torch.zeros(777, config.output_dim, device=device)
+    features = config.features_per_level
+    vec = wp.types.vector(features, wp.float32)
+    pos_wp = wp.from_torch(positions, dtype=wp.vec3)
+    table_wp = wp.from_torch(table, dtype=vec)
+    out_wp = wp.from_torch(want.view(777, levels, features), dtype=vec)
+    for level in range(levels):
+        args = [pos_wp, table_wp, level, config.resolutions[level], int(config.hashed[level])]
+        args += [config.table_size - 1, out_wp]
+        wp.launch(kernels.KERNELS["forward", wp.float32, features], 777, args, device=pos_wp.device)
+    assert torch.equal(hash_encode(positions, table, config), want)
+
+
 # ---------------------------------------------------------------- Warp-level launcher
 def test_launcher_under_tape_matches_op(device):
     config = CONFIGS["mixed"]

@@ -12,8 +12,9 @@ Conventions (exactly those of ``warpnerf.twins.hashgrid`` and ``warpnerf.ops.has
 - Table ``[L, T]`` of ``vecF`` (a ``[L, T, F]`` float tensor); features ``[N, L]`` of ``vecF``
   indexed ``out[i, level]`` (a ``[N, L * F]`` tensor: level l at columns l F .. l F + F - 1).
 
-Each kernel handles ONE level for all points (``dim = N``): level-major processing keeps the
-working set to one level's table, and two host threads can run alternate levels at once because
+Each kernel handles ONE level for all points (``dim = N``), or two neighbouring levels
+(``encode_level_pair``, the forward's fast path): level-major processing keeps the working set to
+one or two levels' tables, and two host threads can run alternate levels at once because
 every launch writes only its own level (CPU atomics are plain read-modify-writes).
 
 All kernels are generic over the float type (float32, float64) and the feature vector length
@@ -75,6 +76,28 @@ def _cell(p: Any, res: int):
     return x0, y0, z0, px - type(px)(x0), py - type(py)(y0), pz - type(pz)(z0)
 
 
+@wp.func
+def _interpolate(
+    p: Any, table: wp.array2d(dtype=Any), level: int, res: int, hashed: int, mask: int
+):
+    """``sum_c w_c(p) table[level, row_c(p)]``: the trilinear blend of one level's 8 corners."""
+    x0, y0, z0, fx, fy, fz = _cell(p, res)
+    one = type(fx)(1.0)
+    gx = one - fx
+    gy = one - fy
+    gz = one - fz
+    r0, r1, r2, r3, r4, r5, r6, r7 = _corner_rows(x0, y0, z0, res, hashed, mask)
+    lo = gy * gz
+    hi = fy * gz
+    acc = (gx * lo) * table[level, r0] + (fx * lo) * table[level, r1]
+    acc = acc + (gx * hi) * table[level, r2] + (fx * hi) * table[level, r3]
+    lo = gy * fz
+    hi = fy * fz
+    acc = acc + (gx * lo) * table[level, r4] + (fx * lo) * table[level, r5]
+    acc = acc + (gx * hi) * table[level, r6] + (fx * hi) * table[level, r7]
+    return acc
+
+
 @wp.kernel
 def encode_level(
     positions: wp.array(dtype=Any),
@@ -94,25 +117,32 @@ def encode_level(
         res: N_l, cells per axis at this level.
         hashed: 1 for a hashed level, 0 for a dense one.
         mask: T - 1 (T is a power of two).
-        out: [N, L] vecF, written at column ``level``.
+        out: [N, L] vecF, written at column ``level`` (any strides).
     """
     i = wp.tid()
+    out[i, level] = _interpolate(positions[i], table, level, res, hashed, mask)
+
+
+@wp.kernel(enable_backward=False)
+def encode_level_pair(
+    positions: wp.array(dtype=Any),
+    table: wp.array2d(dtype=Any),
+    level: int,
+    res: int,
+    hashed: int,
+    res_next: int,
+    hashed_next: int,
+    mask: int,
+    out: wp.array2d(dtype=Any),
+):
+    """``encode_level`` for levels ``level`` and ``level + 1`` in one launch (the same arithmetic,
+    so the same bits): a thread's fixed cost (launch step, position load, output write) is then
+    paid once per two levels, measured 1.2x faster on the forward at N = 2^17, L = 16, F = 2.
+    Arguments as in ``encode_level``; ``res_next`` / ``hashed_next`` describe ``level + 1``."""
+    i = wp.tid()
     p = positions[i]
-    x0, y0, z0, fx, fy, fz = _cell(p, res)
-    one = type(fx)(1.0)
-    gx = one - fx
-    gy = one - fy
-    gz = one - fz
-    r0, r1, r2, r3, r4, r5, r6, r7 = _corner_rows(x0, y0, z0, res, hashed, mask)
-    lo = gy * gz
-    hi = fy * gz
-    acc = (gx * lo) * table[level, r0] + (fx * lo) * table[level, r1]
-    acc = acc + (gx * hi) * table[level, r2] + (fx * hi) * table[level, r3]
-    lo = gy * fz
-    hi = fy * fz
-    acc = acc + (gx * lo) * table[level, r4] + (fx * lo) * table[level, r5]
-    acc = acc + (gx * hi) * table[level, r6] + (fx * hi) * table[level, r7]
-    out[i, level] = acc
+    out[i, level] = _interpolate(p, table, level, res, hashed, mask)
+    out[i, level + 1] = _interpolate(p, table, level + 1, res_next, hashed_next, mask)
 
 
 @wp.kernel(enable_backward=False)
@@ -199,7 +229,8 @@ def accumulate(dst: wp.array(dtype=Any), src: wp.array(dtype=Any)):
 
 
 def _declare_overloads() -> dict:
-    """Concrete overloads: ("forward" | "backward", float type, F), ("accumulate", float type)."""
+    """Concrete overloads: ("forward" | "pair" | "backward", float type, F), ("accumulate", float
+    type)."""
     kernels = {}
     for scalar in FLOAT_TYPES:
         vec3 = wp.types.vector(3, scalar)
@@ -207,6 +238,14 @@ def _declare_overloads() -> dict:
             feat = wp.types.vector(f, scalar)
             kernels["forward", scalar, f] = wp.overload(
                 encode_level,
+                {
+                    "positions": wp.array(dtype=vec3),
+                    "table": wp.array2d(dtype=feat),
+                    "out": wp.array2d(dtype=feat),
+                },
+            )
+            kernels["pair", scalar, f] = wp.overload(
+                encode_level_pair,
                 {
                     "positions": wp.array(dtype=vec3),
                     "table": wp.array2d(dtype=feat),

@@ -10,17 +10,20 @@ Conventions (clamping to the unit cube, N_l cells and N_l + 1 vertices per axis,
 where (N_l + 1)^3 <= T, the uint32 spatial hash above, the [L, T, F] table and level-major
 [N, L * F] output) are documented once, in ``warpnerf.kernels.hashgrid``.
 
-Execution: one 1D launch per level; the levels form two lanes (even, odd) that two host threads
-run at once on the CPU. A lane writes only its own levels' output columns and table-gradient
-rows and accumulates position gradients into its own buffer (lane 1's is added at the end), so
-threaded and single-thread runs are bit-identical. The table gradient is a hand-written scatter
-(8 adds per point and level), bit-identical to the tape's adjoint of the forward kernel on the
+Execution: 1D launches over the points, level by level; the levels form two lanes that two host
+threads run at once on the CPU (the backward: even and odd levels; the forward: pairs of levels,
+alternating, written into a level-major scratch and transposed once). A lane writes only its own
+levels' output columns and table-gradient rows and accumulates position gradients into its own
+buffer (lane 1's is added at the end), so threaded and single-thread runs are bit-identical. The
+table gradient is a hand-written scatter (8 adds per point and level), bit-identical to the
+tape's adjoint of the forward kernel on the
 CPU. Double backward is not supported (it raises).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -139,9 +142,37 @@ def _launch_levels(kernel, config: HashGridConfig, head: list, tail, threaded: b
 
 
 def _encode(pos: wp.array, table: wp.array, out: wp.array, config: HashGridConfig, threaded: bool):
-    """Forward on vector views: pos [N] vec3, table [L, T] vecF, out [N, L] vecF."""
-    kernel = kernels.KERNELS["forward", pos.dtype._wp_scalar_type_, config.features_per_level]
-    _launch_levels(kernel, config, [pos, table], lambda _: [out], threaded)
+    """Forward on vector views: pos [N] vec3, table [L, T] vecF, out [N, L] vecF (any strides).
+
+    Levels go in pairs (``encode_level_pair``; a last odd level alone), and the pairs alternate
+    between the two lanes: (0, 1), (4, 5), ... on lane 0 and (2, 3), (6, 7), ... on lane 1.
+    """
+    scalar, features = pos.dtype._wp_scalar_type_, config.features_per_level
+    single, pair = (
+        kernels.KERNELS["forward", scalar, features],
+        kernels.KERNELS["pair", scalar, features],
+    )
+    levels, mask = config.num_levels, config.table_size - 1
+    res, hashed = config.resolutions, [int(h) for h in config.hashed]
+
+    def lane(k: int) -> None:
+        for first in range(2 * k, levels, 4):
+            if first + 1 < levels:
+                args = [pos, table, first, res[first], hashed[first], res[first + 1]]
+                args += [hashed[first + 1], mask, out]
+                wp.launch(pair, dim=pos.shape[0], inputs=args, device=pos.device, record_tape=False)
+            else:
+                args = [pos, table, first, res[first], hashed[first], mask, out]
+                wp.launch(
+                    single, dim=pos.shape[0], inputs=args, device=pos.device, record_tape=False
+                )
+
+    _wp.load_module(kernels, str(pos.device))
+    if threaded:
+        _wp.run_parallel([lambda: lane(0), lambda: lane(1)])
+    else:
+        lane(0)
+        lane(1)
 
 
 def _encode_backward(
@@ -198,6 +229,36 @@ class _NoDoubleBackward(torch.autograd.Function):
         )
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(shape: tuple[int, int, int], like: torch.Tensor) -> torch.Tensor:
+    """A reused per-thread [L, N, F] buffer (its contents are garbage). Reuse matters: a fresh
+    multi-megabyte tensor is fresh pages, and faulting them in cost as much as a level's launch.
+    Only the forward's output staging uses it; nothing that outlives the call is kept in it."""
+    key = (shape, like.dtype, like.device)
+    cached = getattr(_SCRATCH, "buffer", None)
+    if cached is None or cached[0] != key:
+        _SCRATCH.buffer = (key, torch.empty(shape, dtype=like.dtype, device=like.device))
+    return _SCRATCH.buffer[1]
+
+
+def _level_major_view(tensor: torch.Tensor, features: int) -> wp.array:
+    """A [N, L] ``vecF`` Warp view of a contiguous [L, N, F] tensor: index ``[i, level]`` as the
+    kernels do, memory level-major, so one level's launch reads or writes consecutive rows."""
+    levels, n = tensor.shape[0], tensor.shape[1]
+    dtype = wp.types.vector(features, _wp.float_type(tensor.dtype))
+    row = features * tensor.element_size()
+    _wp.init()
+    return wp.array(
+        ptr=tensor.data_ptr(),
+        dtype=dtype,
+        shape=(n, levels),
+        strides=(row, n * row),
+        device=wp.device_from_torch(tensor.device),
+    )
+
+
 def _wp_view(tensor: torch.Tensor | None, features: int) -> wp.array | None:
     """Zero-copy view of a [..., features] float tensor as an array of vectors (None: None)."""
     if tensor is None:
@@ -209,12 +270,15 @@ class _HashEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, positions, table, config: HashGridConfig, threaded: bool):
         n, levels, features = positions.shape[0], config.num_levels, config.features_per_level
-        out = torch.empty(n, levels * features, dtype=table.dtype, device=table.device)
-        out_wp = _wp_view(out.view(n, levels, features), features)
+        # Level-major scratch, then one transposing copy: a level's launch then writes whole
+        # cache lines instead of F values per line of an [N, L * F] row (measured 1.25x on the
+        # forward at N = 2^17, L = 16, F = 2, the copy included).
+        scratch = _scratch((levels, n, features), table)
+        out_wp = _level_major_view(scratch, features)
         _encode(_wp_view(positions, 3), _wp_view(table, features), out_wp, config, threaded)
         ctx.save_for_backward(positions, table)
         ctx.config, ctx.threaded = config, threaded
-        return out
+        return scratch.permute(1, 0, 2).reshape(n, levels * features)
 
     @staticmethod
     def backward(ctx, grad_out):
