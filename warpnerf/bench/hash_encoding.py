@@ -11,7 +11,8 @@ encoding: a tiny Warp kernel in which every thread sums ``READS_PER_THREAD`` flo
 hashed (pseudo-random, independent) indices of a table, run on two host threads. Its reads per
 second, for a table of the encoding's byte size and for one level's byte size (level-major
 processing only touches one level at a time), bound the encoding's corner reads per second
-(8 per point and level in the forward pass).
+(8 per point and level in the forward pass). The floors are timed in the same alternated runs as
+the forwards, so a neighbour that slows the machine slows numerator and denominator alike.
 """
 
 from __future__ import annotations
@@ -46,37 +47,35 @@ def _gather_sum(
     out[t] = float(acc)
 
 
-def gather_floor(table_bytes: int, num_reads: int = 1 << 24, reps: int = 5) -> float:
-    """Random independent 8-byte reads per second (millions) from a table of ``table_bytes``.
+class GatherFloor:
+    """The gather kernel over a table of ``table_bytes`` (rounded down to a power of two of
+    float64 entries), ``num_reads`` random independent 8-byte reads per call, split over two host
+    threads: call it to run once; ``reads_per_s(ms)`` turns a time into millions of reads/s.
+    A callable, so it can join the alternated runs of ``median_ms`` beside what it bounds."""
 
-    Args:
-        table_bytes: table size in bytes (rounded down to a power of two of float64 entries).
-        num_reads: total reads per run (split over two host threads).
-        reps: timed runs (median).
+    def __init__(self, table_bytes: int, num_reads: int = 1 << 24):
+        _wp.init()
+        self.entries = 1 << max(int(table_bytes // 8).bit_length() - 1, 0)
+        self.table = wp.full(self.entries, 1.0, dtype=wp.float64, device="cpu")
+        self.half = num_reads // READS_PER_THREAD // 2
+        self.out = wp.empty(2 * self.half, dtype=float, device="cpu")
+        self.pool = ThreadPoolExecutor(max_workers=1)
+        wp.load_module(_gather_sum.module, device="cpu")
 
-    Returns:
-        Millions of reads per second, two threads together.
-    """
-    _wp.init()
-    entries = 1 << max(int(table_bytes // 8).bit_length() - 1, 0)
-    table = wp.full(entries, 1.0, dtype=wp.float64, device="cpu")
-    threads = num_reads // READS_PER_THREAD
-    out = wp.empty(threads, dtype=float, device="cpu")
-    half = threads // 2
-    wp.load_module(_gather_sum.module, device="cpu")
+    def _launch(self, offset: int) -> None:
+        args = [self.table, self.entries - 1, offset, self.out]
+        wp.launch(_gather_sum, dim=self.half, inputs=args, device="cpu")
 
-    def launch(offset: int) -> None:
-        wp.launch(_gather_sum, dim=half, inputs=[table, entries - 1, offset, out], device="cpu")
+    def __call__(self) -> None:
+        future = self.pool.submit(self._launch, self.half)
+        self._launch(0)
+        future.result()
 
-    with ThreadPoolExecutor(max_workers=1) as pool:
+    def reads_per_s(self, ms: float) -> float:
+        return 2 * self.half * READS_PER_THREAD / (ms * 1e-3) / 1e6
 
-        def run() -> None:
-            future = pool.submit(launch, half)
-            launch(0)
-            future.result()
-
-        ms = median_ms({"floor": run}, reps)["floor"]
-    return 2 * half * READS_PER_THREAD / (ms * 1e-3) / 1e6
+    def close(self) -> None:
+        self.pool.shutdown()
 
 
 def _fwd_bwd(encode: Callable, positions, table, grad_out) -> Callable[[], None]:
@@ -106,7 +105,8 @@ def bench_hash_encoding(
         "torch_fwd_ms", "torch_fwd_bwd_ms", "speedup_fwd", "speedup", "corner_reads_M_per_s",
         "floor_table_M_per_s", "floor_level_M_per_s", "fraction_of_level_floor"}, ...}``
         where ``speedup`` is torch / Warp for forward+backward and the floors are
-        ``gather_floor`` for the whole table's and one level's byte size.
+        ``GatherFloor`` runs over the whole table's and one level's byte size, alternated with
+        the forwards (one machine state for the numerator and the denominator).
     """
     _wp.init()
     torch.set_num_threads(2)
@@ -130,11 +130,18 @@ def bench_hash_encoding(
         def twin(p, t, config=config):
             return hash_encode_torch(p, t, config.base_resolution, config.max_resolution)
 
-        with torch.no_grad():
+        table_bytes = table.numel() * table.element_size()
+        floors = {
+            "table": GatherFloor(table_bytes),
+            "level": GatherFloor(table_bytes // num_levels),
+        }
+        with torch.no_grad():  # the floors alternate with the forwards: the same machine state
             fwd = median_ms(
                 {
                     "warp": lambda t=table: warp(positions, t),
                     "torch": lambda t=table: twin(positions, t),
+                    "floor_table": floors["table"],
+                    "floor_level": floors["level"],
                 },
                 reps,
             )
@@ -146,9 +153,10 @@ def bench_hash_encoding(
             },
             reps,
         )
-        table_bytes = table.numel() * table.element_size()
-        floor_table = gather_floor(table_bytes)
-        floor_level = gather_floor(table_bytes // num_levels)
+        floor_table = floors["table"].reads_per_s(fwd["floor_table"])
+        floor_level = floors["level"].reads_per_s(fwd["floor_level"])
+        for floor in floors.values():
+            floor.close()
         reads = num_points * num_levels * 8 / (fwd["warp"] * 1e-3) / 1e6
         results[f"log2_T={log2_t}"] = {
             "warp_fwd_ms": fwd["warp"],
