@@ -53,3 +53,32 @@ def test_bad_argument_is_one_line_and_status_2(tmp_path):
 def test_bench_repeats_must_be_positive(capsys):
     assert main(["bench", "kernels", "--quick", "--repeats", "0"]) == 2
     assert "repeats must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["dreamfusion", "latent-nerf"])
+def test_bench_step_accounts_for_the_whole_step(capsys, method):
+    args = ["bench", "step", "--method", method, "--steps", "2", "--warmup", "1", "--json"]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    phases = result["phases_s_per_step"]
+    must = {"march", "field", "composite", "sds", "backward", "optimizer"}
+    if method == "dreamfusion":
+        must.add("vae encode")
+    assert must <= {k for k, v in phases.items() if v > 0}
+    # every phase is disjoint and "other" is the remainder: they add up to the mean step
+    mean = sum(result["s_per_step"]) / result["steps"]
+    assert sum(phases.values()) == pytest.approx(mean, rel=1e-6)
+    assert min(phases.values()) >= 0.0
+    backward = result["backward_s_per_step"]
+    assert backward["hash encoding (warp)"] > 0 and backward["composite (warp)"] > 0
+    assert ("vae encoder (conv)" in backward) == (method == "dreamfusion")
+    assert sum(backward.values()) <= phases["backward"] * 1.05
+    # the timers are gone afterwards: torch's own backward is back
+    import torch
+
+    assert torch.Tensor.backward.__name__ == "backward"
+
+
+def test_bench_step_bad_steps_is_one_line(capsys):
+    assert main(["bench", "step", "--steps", "0"]) == 2
+    assert "steps must be >= 1" in capsys.readouterr().err

@@ -43,6 +43,17 @@ def _build_parser() -> argparse.ArgumentParser:
         "--quick", action="store_true", help="small sizes, 3 repeats: checks the harness only"
     )
 
+    step = bench_targets.add_parser(
+        "step", help="one generation step's time, phase by phase (a real run's defaults)"
+    )
+    step.add_argument("--prompt", default="a red cube", help="a catalogue prompt")
+    step.add_argument("--method", choices=cli_runs.METHODS, default="dreamfusion")
+    step.add_argument("--backend", choices=cli_runs.BACKENDS, default="ngp")
+    step.add_argument("--steps", type=int, default=30, help="timed steps (median reported)")
+    step.add_argument("--warmup", type=int, default=10, help="untimed steps first")
+    step.add_argument("--threads", type=int, help="torch threads (default: torch's setting)")
+    step.add_argument("--json", action="store_true", help="print one JSON object")
+
     catalogue = commands.add_parser(
         "catalogue", help="render the ground-truth catalogue into one PNG grid"
     )
@@ -83,6 +94,21 @@ def _run(args: argparse.Namespace) -> int:
         from warpnerf.bench.kernels import main as bench_kernels
 
         return bench_kernels(repeats=args.repeats, quick=args.quick, as_json=args.json)
+    if args.command == "bench" and args.target == "step":
+        from warpnerf.bench.step import main as bench_step
+
+        try:
+            return bench_step(
+                as_json=args.json,
+                prompt=args.prompt,
+                method=args.method,
+                backend=args.backend,
+                steps=args.steps,
+                warmup=args.warmup,
+                threads=args.threads,
+            )
+        except ValueError as err:
+            raise UsageError(str(err)) from None
     if args.command == "experiments":
         from warpnerf import cli_experiments
 

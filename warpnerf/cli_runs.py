@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from warpnerf.methods import METHODS
+from warpnerf.trainer import BACKENDS
 
 
 def add_parsers(commands) -> None:
@@ -27,7 +28,7 @@ def add_parsers(commands) -> None:
     gen.add_argument("--method", choices=METHODS, default="dreamfusion")
     gen.add_argument(
         "--backend",
-        choices=("ngp", "nerfacto", "tensorf"),
+        choices=BACKENDS,
         default="ngp",
         help="NeRF representation: hash grid + occupancy grid (ngp), + proposal sampling "
         "(nerfacto), or TensoRF's vector-matrix factors (tensorf)",

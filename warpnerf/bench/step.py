@@ -1,0 +1,205 @@
+"""``warpnerf bench step``: where one generation step's time goes, method by backend.
+
+A ``Trainer`` for a catalogue prompt with the embedded prior (the defaults of ``generate``, so
+the numbers are those of a real run's step) trains ``warmup`` steps, then ``steps`` timed steps
+(the median is the issue's s/step). During the timed steps the pieces of ``train_step`` are
+wrapped with timers, on this trainer's objects only (nothing global is changed after the call):
+
+- ``march`` (the sampler: occupancy-grid march, or nerfacto's proposal networks),
+  ``field`` (encoding + heads at the samples), ``normals`` (the extra density evaluations of
+  shaded steps), ``composite``; ``render other`` is the rest of the render (camera rays, sample
+  points, gathers);
+- ``vae encode`` (DreamFusion), ``sds`` (the UNet's guided noise prediction, batch 2 x 2);
+- ``backward`` (everything the loss's backward runs), ``optimizer``, ``grid update``;
+- ``other``: the step's total minus all of the above (camera sampling, losses, logging).
+
+``backward`` is split further with ``torch.profiler`` over the timed steps: the autograd nodes
+are grouped into the VAE encoder's convolutions, the MLP's matrix products, each Warp op's
+hand-written backward and the rest of torch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import statistics
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+#: Autograd node name fragments -> the group they are reported in (first match wins).
+BACKWARD_GROUPS = (
+    ("Convolution", "vae encoder (conv)"),
+    ("_HashEncode", "hash encoding (warp)"),
+    ("_VMSample", "tensorf sampling (warp)"),
+    ("_Composite", "composite (warp)"),
+    ("_Shade", "shading (warp)"),
+    ("Addmm", "mlp (matmul)"),
+    ("Mm", "mlp (matmul)"),
+)
+_NODE = "autograd::engine::evaluate_function: "
+
+
+class _Timers:
+    """Accumulated seconds per label of wrapped callables (only while ``active``)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+        self.active = False
+
+    def wrap(self, label: str, fn: Callable) -> Callable:
+        def timed(*args, **kwargs):
+            if not self.active:
+                return fn(*args, **kwargs)
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[label] += time.perf_counter() - start
+
+        return timed
+
+
+@contextlib.contextmanager
+def _patched(obj: Any, name: str, value: Any):
+    """Set ``obj.name`` to ``value`` for the block (an instance or a module attribute)."""
+    had = name in vars(obj)
+    old = vars(obj).get(name)
+    setattr(obj, name, value)
+    try:
+        yield
+    finally:
+        if had:
+            setattr(obj, name, old)
+        else:
+            delattr(obj, name)
+
+
+def _backward_group(node: str) -> str:
+    for fragment, group in BACKWARD_GROUPS:
+        if fragment in node:
+            return group
+    return "other torch"
+
+
+def bench_step(
+    prompt: str = "a red cube",
+    method: str = "dreamfusion",
+    backend: str = "ngp",
+    steps: int = 30,
+    warmup: int = 10,
+    threads: int | None = None,
+    **overrides,
+) -> dict[str, Any]:
+    """Profile ``steps`` training steps after ``warmup`` (module docstring).
+
+    Args:
+        prompt: a prompt the embedded prior knows. method, backend: as ``generate``'s.
+        steps: timed steps (>= 1). warmup: untimed steps first (>= 0; compiles, grid warm-up).
+        threads: torch threads (default: torch's current setting).
+        **overrides: other ``GenerateConfig`` fields.
+
+    Returns:
+        {"config": {...}, "s_per_step_median", "s_per_step": [..], "phases_s_per_step":
+        {label: seconds per step}, "backward_s_per_step": {group: seconds per step},
+        "torch_threads"}.
+    """
+    from warpnerf import renderer, sds
+    from warpnerf.prior.interface import load_prior
+    from warpnerf.trainer import GenerateConfig, Trainer
+
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if warmup < 0:
+        raise ValueError(f"warmup must be >= 0, got {warmup}")
+    if threads is not None:
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        torch.set_num_threads(threads)
+    config = GenerateConfig(
+        prompt=prompt, method=method, backend=backend, steps=warmup + steps, **overrides
+    )
+    trainer = Trainer(config, load_prior(config.prior))
+    for _ in range(warmup):
+        trainer.train_step()
+    timers = _Timers()
+    prior, grid, field = trainer.prior, trainer.grid, trainer.field
+    patches = [
+        (trainer, "latents", timers.wrap("render", trainer.latents)),
+        (prior, "encode_image", timers.wrap("vae encode", prior.encode_image)),
+        (grid, "march", timers.wrap("march", grid.march)),
+        (field, "forward", timers.wrap("field", field.forward)),
+        (
+            renderer,
+            "forward_difference_normals",
+            timers.wrap("normals", renderer.forward_difference_normals),
+        ),
+        (renderer, "composite", timers.wrap("composite", renderer.composite)),
+        (sds, "sds_gradient", timers.wrap("sds", sds.sds_gradient)),
+        (torch.Tensor, "backward", timers.wrap("backward", torch.Tensor.backward)),
+        (trainer.optimizer, "step", timers.wrap("optimizer", trainer.optimizer.step)),
+        (grid, "update", timers.wrap("grid update", grid.update)),
+    ]
+    totals = []
+    with contextlib.ExitStack() as stack:
+        for obj, name, value in patches:
+            stack.enter_context(_patched(obj, name, value))
+        profiler = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+        with profiler:
+            timers.active = True
+            for _ in range(steps):
+                start = time.perf_counter()
+                trainer.train_step()
+                totals.append(time.perf_counter() - start)
+            timers.active = False
+    backward: dict[str, float] = defaultdict(float)
+    for event in profiler.events():
+        if event.name.startswith(_NODE):
+            backward[_backward_group(event.name[len(_NODE) :])] += event.cpu_time_total * 1e-6
+    seconds = dict(timers.seconds)
+    inside = sum(seconds.get(k, 0.0) for k in ("vae encode", "march", "field", "normals"))
+    inside += seconds.get("composite", 0.0)
+    phases = {k: v for k, v in seconds.items() if k != "render"}
+    phases["render other"] = max(seconds.get("render", 0.0) - inside, 0.0)
+    phases["other"] = max(sum(totals) - sum(phases.values()), 0.0)
+    per = lambda d: dict(sorted(((k, v / steps) for k, v in d.items()), key=lambda kv: -kv[1]))  # noqa: E731
+    return {
+        "config": {"prompt": prompt, "method": method, "backend": backend, **overrides},
+        "steps": steps,
+        "warmup": warmup,
+        "s_per_step_median": statistics.median(totals),
+        "s_per_step": totals,
+        "phases_s_per_step": per(phases),
+        "backward_s_per_step": per(backward),
+        "torch_threads": torch.get_num_threads(),
+        "parameters": trainer.num_parameters(),
+    }
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """A plain-text breakdown (ms per step and share of the mean step)."""
+    c = result["config"]
+    mean = statistics.fmean(result["s_per_step"])
+    lines = [
+        f"{c['method']} / {c['backend']} / {c['prompt']!r}: median "
+        f"{result['s_per_step_median']:.3f} s/step over {result['steps']} steps after "
+        f"{result['warmup']}, torch threads "
+        f"{result['torch_threads']}, {result['parameters']} parameters",
+    ]
+    for title, key in (("step", "phases_s_per_step"), ("backward", "backward_s_per_step")):
+        lines.append(f"  {title}:")
+        for label, s in result[key].items():
+            lines.append(f"    {label:<26} {1e3 * s:8.1f} ms  {100 * s / mean:5.1f}%")
+    return "\n".join(lines)
+
+
+def main(as_json: bool = False, **kwargs) -> int:
+    """Run ``bench_step`` and print the breakdown (or one JSON object with ``as_json``)."""
+    with contextlib.redirect_stdout(sys.stderr):
+        result = bench_step(**kwargs)
+    print(json.dumps(result, indent=2) if as_json else format_report(result))
+    return 0
