@@ -410,3 +410,15 @@ def test_launcher_bad_inputs(device):
     nan[0, 0] = float("nan")
     with pytest.raises(ValueError, match="positions"):
         hash_encode_wp(wp.from_torch(nan, dtype=wp.vec3), table_wp, out_wp, config)
+
+
+@pytest.mark.parametrize(("n", "levels"), [(1, 3), (50, 1), (1, 1)])
+def test_outputs_never_alias_the_reused_scratch(device, n, levels):
+    """The forward stages its output in a buffer reused by the next call: what it returns must
+    be its own memory, also where N or L is 1 and a reshape could have been a view."""
+    config = _cfg(levels, 10, 4, 90)
+    positions, table = _inputs(config, n, device, seed=3)
+    first = hash_encode(positions, table, config)
+    kept = first.clone()
+    hash_encode(positions.flip(0) * 0.5, table * 2.0, config)
+    assert torch.equal(first, kept)

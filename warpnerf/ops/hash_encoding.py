@@ -278,7 +278,10 @@ class _HashEncode(torch.autograd.Function):
         _encode(_wp_view(positions, 3), _wp_view(table, features), out_wp, config, threaded)
         ctx.save_for_backward(positions, table)
         ctx.config, ctx.threaded = config, threaded
-        return scratch.permute(1, 0, 2).reshape(n, levels * features)
+        # An explicit copy: reshape() would return a view of the reused scratch when N or L is 1.
+        out = torch.empty(n, levels * features, dtype=table.dtype, device=table.device)
+        out.view(n, levels, features).copy_(scratch.permute(1, 0, 2))
+        return out
 
     @staticmethod
     def backward(ctx, grad_out):
