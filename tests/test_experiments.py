@@ -45,8 +45,10 @@ def test_plans_set_what_their_labels_say():
     spec = by_key["dreamfusion-tensorf-frog-s0"]
     assert (spec.config["method"], spec.config["backend"]) == ("dreamfusion", "tensorf")
     assert spec.config["prompt"] == "a frog"
-    assert not any(s.labels["method"] == "latent-nerf" and s.labels["backend"] == "tensorf"
-                   for s in by_key.values())  # the thesis's grid
+    assert not any(
+        s.labels["method"] == "latent-nerf" and s.labels["backend"] == "tensorf"
+        for s in by_key.values()
+    )  # the thesis's grid
     sched = {s.labels["schedule"]: s.config["t_schedule"] for s in plan_runs("schedules")}
     assert sched == {
         "0.98": "constant:0.98",
@@ -118,12 +120,15 @@ def _fake(labels, iou, wall=10.0):
 
 
 def test_summarise_means_spreads_and_failure_rates():
-    runs = [_fake({"backend": "ngp", "scene": "cube", "seed": s}, v) for s, v in
-            enumerate((0.9, 0.7, 0.4))]
+    runs = [
+        _fake({"backend": "ngp", "scene": "cube", "seed": s}, v)
+        for s, v in enumerate((0.9, 0.7, 0.4))
+    ]
     (row,) = summarise(runs, ("backend",))
     assert row["iou"] == pytest.approx((0.9 + 0.7 + 0.4) / 3)
-    assert row["iou_sd"] == pytest.approx(math.sqrt(((0.9 - 2 / 3) ** 2 + (0.7 - 2 / 3) ** 2
-                                                     + (0.4 - 2 / 3) ** 2) / 2))
+    assert row["iou_sd"] == pytest.approx(
+        math.sqrt(((0.9 - 2 / 3) ** 2 + (0.7 - 2 / 3) ** 2 + (0.4 - 2 / 3) ** 2) / 2)
+    )
     assert (row["failures"], row["runs"]) == (1, 3)
     assert row["failure_ci"] == wilson_interval(1, 3)
     assert row["janus"] is None
@@ -243,8 +248,16 @@ def test_capacity_report_names_the_knee_overall_and_per_scene(tmp_path):
     runs = []
     for scene, ious in (("cube", (0.60, 0.70, 0.80)), ("frog", (0.793, 0.795, 0.80))):
         for (value, params), iou in zip(((12, 1e5), (16, 1e6), (19, 1e7)), ious, strict=True):
-            r = _fake({"backend": "ngp", "knob": "log2_T", "value": str(value), "scene": scene,
-                       "seed": 0}, iou)
+            r = _fake(
+                {
+                    "backend": "ngp",
+                    "knob": "log2_T",
+                    "value": str(value),
+                    "scene": scene,
+                    "seed": 0,
+                },
+                iou,
+            )
             r["parameters"] = params
             runs.append(r)
     knees = experiments.report("capacity", runs, tmp_path)["knee"]

@@ -129,8 +129,15 @@ def test_parse_t_schedule_and_its_round_trips(text, want):
 
 @pytest.mark.parametrize(
     "text",
-    ["cosine", "", "linear", "constant:0.5:0.3", "linear:1:2:3:4:5", "linear:abc",
-     "adaptive:1:2:3:4"],
+    [
+        "cosine",
+        "",
+        "linear",
+        "constant:0.5:0.3",
+        "linear:1:2:3:4:5",
+        "linear:abc",
+        "adaptive:1:2:3:4",
+    ],
 )
 def test_parse_t_schedule_lists_the_accepted_forms(text):
     with pytest.raises(ValueError, match="accepted: constant, constant:<value>, linear:<end>"):
@@ -172,8 +179,9 @@ def _feed(schedule, fractions, start=0, every=16, total=400):
 
 
 def test_adaptive_schedule_waits_for_the_geometry_to_settle_then_anneals():
-    s = AdaptiveMaxT(start=0.98, end=0.5, duration=0.25, tolerance=0.02, window=2, patience=2,
-                     earliest=0.1)
+    s = AdaptiveMaxT(
+        start=0.98, end=0.5, duration=0.25, tolerance=0.02, window=2, patience=2, earliest=0.1
+    )
     _feed(s, [0.10, 0.12, 0.15, 0.18, 0.20])  # growing: never calm over two readings
     assert s.settled_at is None and s.calm == 0
     assert s.t_max(80, 400) == 0.98 and s.t_max(400, 400) == 0.98  # unsettled: stays high

@@ -151,9 +151,7 @@ def _capacity_variants() -> list[tuple[str, str, Callable]]:
 
 def _tensorf_variants() -> list[tuple[str, str, Callable]]:
     def ranks(d, a):
-        return lambda c: replace(
-            c, tensorf=replace(c.tensorf, density_rank=d, appearance_rank=a)
-        )
+        return lambda c: replace(c, tensorf=replace(c.tensorf, density_rank=d, appearance_rank=a))
 
     return [("ranks", f"{d}/{a}", ranks(d, a)) for d, a in ((4, 12), (8, 24), (16, 48), (24, 72))]
 
@@ -703,8 +701,13 @@ def write_charts(name, results, overall, group_by, out: Path) -> list[str]:
             ax.annotate(_label(r, group_by), (r["wall_time_s"], r[metric]), fontsize=7)
         front = pareto_front(pts)
         if front:
-            ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=1,
-                    label="Pareto front")
+            ax.plot(
+                [pts[i][0] for i in front],
+                [pts[i][1] for i in front],
+                "k--",
+                lw=1,
+                label="Pareto front",
+            )
             ax.legend(fontsize=8)
         ax.set_xlabel("wall time per run (s)")
         ax.set_ylabel({"iou": "mean IoU", "psnr": "mean PSNR (dB)"}[metric])
@@ -884,7 +887,14 @@ def colour_report(out: str | Path) -> list[dict]:
         albedo = ((views.albedo - (1 - op)) / op).clamp(0, 1)  # un-composite from white
         ours, truth = saturation(albedo, both), saturation(gt.albedo, both)
         ratio = None if ours is None or not truth else ours / truth
-        rows.append({"key": spec["key"], "labels": spec["labels"], "saturation": ours,
-                     "truth_saturation": truth, "ratio": ratio})
+        rows.append(
+            {
+                "key": spec["key"],
+                "labels": spec["labels"],
+                "saturation": ours,
+                "truth_saturation": truth,
+                "ratio": ratio,
+            }
+        )
     (out / "colour.json").write_text(json.dumps(rows, indent=1) + "\n")
     return rows
