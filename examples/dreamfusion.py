@@ -1,6 +1,7 @@
 """DreamFusion on the CPU: a prompt becomes a NeRF by score distillation through the VAE.
 
-What it shows: the RGB (albedo) head of the hash-grid field is rendered by Warp kernels,
+What it shows: the RGB (albedo) head of the field (TensoRF's vector-matrix factors, the default
+backend) is rendered by Warp kernels,
 shaded with albedo / Lambertian / textureless shading, encoded by the prior's VAE *with
 gradient*, and pushed by the SDS gradient of the embedded latent diffusion prior. Compare
 ``latent_nerf.py``: the same loop, but the field renders the prior's latents directly and there
@@ -19,11 +20,12 @@ from pathlib import Path
 
 import torch
 
-from warpnerf.field import FieldConfig
-from warpnerf.ops.hash_encoding import HashGridConfig
 from warpnerf.prior.interface import load_prior
 from warpnerf.run import generate
+from warpnerf.tensorf import TensoRFConfig
 from warpnerf.trainer import GenerateConfig
+
+TINY_TENSORF = TensoRFConfig(resolution=16, density_rank=2, appearance_rank=4, appearance_dim=8)
 
 
 class Example:
@@ -34,19 +36,11 @@ class Example:
     ):
         if device != "cpu":
             raise ValueError("this example runs on the CPU device (device='cpu')")
-        field = FieldConfig()
-        if tiny:  # a seconds-long smoke configuration (the example's test)
-            field = FieldConfig(
-                encoding=HashGridConfig(num_levels=4, log2_hashmap_size=12, max_resolution=64)
-            )
+        # the default backend (TensoRF's vector-matrix factors); tiny: a seconds-long smoke
+        # configuration (the example's test)
+        small = dict(batch=1, resolution=16, tensorf=TINY_TENSORF) if tiny else {}
         self.config = GenerateConfig(
-            prompt=prompt,
-            method="dreamfusion",
-            steps=steps,
-            seed=seed,
-            resolution=16 if tiny else 64,
-            batch=1 if tiny else 2,
-            field=field,
+            prompt=prompt, method="dreamfusion", steps=steps, seed=seed, **small
         )
         self.out = out
         self.prior = load_prior()

@@ -1,6 +1,7 @@
 """Latent-NeRF on the CPU: a NeRF that renders the prior's latents, trained by score distillation.
 
-What it shows: the hash-grid field has a 4-channel latent head; Warp kernels render it at the
+What it shows: the field (TensoRF's vector-matrix factors, the default backend) has a 4-channel
+latent head; Warp kernels render it at the
 prior's latent size (16x16), over the latent of a white image, and the SDS gradient of the
 embedded latent diffusion prior is applied to that render directly: no VAE in the loop, so a
 step costs a fraction of DreamFusion's. Images come from decoding the latent renders with the
@@ -19,11 +20,12 @@ from pathlib import Path
 
 import torch
 
-from warpnerf.field import FieldConfig
-from warpnerf.ops.hash_encoding import HashGridConfig
 from warpnerf.prior.interface import load_prior
 from warpnerf.run import generate
+from warpnerf.tensorf import TensoRFConfig
 from warpnerf.trainer import GenerateConfig
+
+TINY_TENSORF = TensoRFConfig(resolution=16, density_rank=2, appearance_rank=4, appearance_dim=8)
 
 
 class Example:
@@ -34,18 +36,11 @@ class Example:
     ):
         if device != "cpu":
             raise ValueError("this example runs on the CPU device (device='cpu')")
-        field = FieldConfig()
-        if tiny:  # a seconds-long smoke configuration (the example's test)
-            field = FieldConfig(
-                encoding=HashGridConfig(num_levels=4, log2_hashmap_size=12, max_resolution=64)
-            )
+        # the default backend (TensoRF's vector-matrix factors); tiny: a seconds-long smoke
+        # configuration (the example's test)
+        small = dict(batch=1, resolution=16, tensorf=TINY_TENSORF) if tiny else {}
         self.config = GenerateConfig(
-            prompt=prompt,
-            method="latent-nerf",
-            steps=steps,
-            seed=seed,
-            batch=1 if tiny else 2,
-            field=field,
+            prompt=prompt, method="latent-nerf", steps=steps, seed=seed, **small
         )
         self.out = out
         self.prior = load_prior()

@@ -45,11 +45,21 @@ def test_config_round_trips_through_json(backend, method):
     assert (defaults.proposal is not None) == (backend == "nerfacto")
 
 
+def test_old_run_folders_read_as_hash_grid_runs():
+    """config.json files written before backends existed hold no "backend": they were ngp runs,
+    whatever the default is now."""
+    data = config("ngp").to_dict()
+    for name in ("backend", "tensorf", "proposal"):
+        data.pop(name)
+    assert GenerateConfig.from_dict(data) == config("ngp")
+    assert GenerateConfig(prompt="a red cube").backend == "tensorf"  # the default
+
+
 def test_backend_config_errors():
     with pytest.raises(ValueError, match="backend must be one of"):
         GenerateConfig(prompt="a red cube", backend="mipnerf")
     with pytest.raises(ValueError, match="tensorf options need backend 'tensorf'"):
-        GenerateConfig(prompt="a red cube", tensorf=TINY_TENSORF)
+        GenerateConfig(prompt="a red cube", backend="ngp", tensorf=TINY_TENSORF)
     with pytest.raises(ValueError, match="proposal options need backend 'nerfacto'"):
         GenerateConfig(prompt="a red cube", backend="tensorf", proposal=TINY_PROPOSAL)
     with pytest.raises(TypeError, match="tensorf must be a TensoRFConfig"):
@@ -67,8 +77,9 @@ def test_backend_config_errors():
     ],
 )
 @pytest.mark.parametrize("method", ["dreamfusion", "latent-nerf"])
-def test_every_backend_trains_both_methods(prior, backend, field_type, sampler_type, method,
-                                          one_torch_thread):
+def test_every_backend_trains_both_methods(
+    prior, backend, field_type, sampler_type, method, one_torch_thread
+):
     trainer = Trainer(config(backend, method), prior)
     assert type(trainer.field).__name__ == field_type
     assert isinstance(trainer.grid, sampler_type)
@@ -87,8 +98,11 @@ def test_every_backend_trains_both_methods(prior, backend, field_type, sampler_t
         tables = [p for p in trainer.grid.parameters() if p.dim() == 2]
         assert tables and all(
             not torch.equal(a, p.detach())
-            for a, p in zip(before[-len(list(trainer.grid.parameters())):],
-                            trainer.grid.parameters(), strict=True)
+            for a, p in zip(
+                before[-len(list(trainer.grid.parameters())) :],
+                trainer.grid.parameters(),
+                strict=True,
+            )
             if p.dim() == 2
         )
     assert trainer.num_parameters() == sum(p.numel() for p in own)
@@ -130,8 +144,21 @@ def test_generate_command_takes_the_backend(tmp_path, capsys, one_torch_thread):
     from warpnerf import cli
 
     out = tmp_path / "run"
-    argv = ["generate", "a red cube", "--method", "latent-nerf", "--backend", "tensorf",
-            "--steps", "2", "--batch", "1", "--out", str(out), "--quiet"]
+    argv = [
+        "generate",
+        "a red cube",
+        "--method",
+        "latent-nerf",
+        "--backend",
+        "tensorf",
+        "--steps",
+        "2",
+        "--batch",
+        "1",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert cli.main(argv) == 0
     stored = json.loads((out / "config.json").read_text())
     assert stored["backend"] == "tensorf" and stored["tensorf"]["head"] == "latent"

@@ -55,9 +55,11 @@ def test_bench_repeats_must_be_positive(capsys):
     assert "repeats must be >= 1" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("backend", ["ngp", "tensorf"])
 @pytest.mark.parametrize("method", ["dreamfusion", "latent-nerf"])
-def test_bench_step_accounts_for_the_whole_step(capsys, method):
-    args = ["bench", "step", "--method", method, "--steps", "2", "--warmup", "1", "--json"]
+def test_bench_step_accounts_for_the_whole_step(capsys, method, backend):
+    args = ["bench", "step", "--method", method, "--backend", backend, "--json"]
+    args += ["--steps", "2", "--warmup", "1"]
     assert main(args) == 0
     result = json.loads(capsys.readouterr().out)
     phases = result["phases_s_per_step"]
@@ -70,7 +72,8 @@ def test_bench_step_accounts_for_the_whole_step(capsys, method):
     assert sum(phases.values()) == pytest.approx(mean, rel=1e-6)
     assert min(phases.values()) >= 0.0
     backward = result["backward_s_per_step"]
-    assert backward["hash encoding (warp)"] > 0 and backward["composite (warp)"] > 0
+    own = {"ngp": "hash encoding (warp)", "tensorf": "tensorf sampling (warp)"}[backend]
+    assert backward[own] > 0 and backward["composite (warp)"] > 0
     assert ("vae encoder (conv)" in backward) == (method == "dreamfusion")
     assert sum(backward.values()) <= phases["backward"] * 1.05
     # the timers are gone afterwards: torch's own backward is back

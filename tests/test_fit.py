@@ -32,6 +32,7 @@ TINY = FitConfig(
     grid_every=8,
     checkpoint_every=20,
     log_every=10,
+    backend="ngp",  # the tiny hash grid; test_fit_follows_every_backend runs the others
     field=TINY_FIELD,
 )
 FILES = {"config.json", "checkpoint.pt", "metrics.jsonl", "turntable.gif", "mesh.ply"}
@@ -58,6 +59,43 @@ def test_tiny_fit_beats_the_initial_blob(fitted, one_torch_thread):
     assert after["iou"] > before["iou"] + 0.3 and after["iou"] > 0.85
     assert after["psnr"] > before["psnr"] + 5.0
     assert not after["failed"]
+
+
+@pytest.mark.parametrize("backend", ["tensorf", "nerfacto"])
+def test_fit_follows_every_backend(backend, one_torch_thread):
+    """The upper bound is that of the field and sampler generation uses: a fit builds the
+    backend's field (and nerfacto's proposal networks, trained by the interlevel loss) and a
+    short fit already moves the blob toward the cube."""
+    from warpnerf.proposal import ProposalConfig, ProposalSampler
+    from warpnerf.tensorf import TensoRFConfig, TensoRFField
+
+    extra = {"tensorf": TensoRFConfig(resolution=16, density_rank=4, appearance_rank=8)}
+    if backend == "nerfacto":
+        extra = {"field": TINY_FIELD, "proposal": ProposalConfig(num_proposal_samples=(16, 8))}
+    cfg = replace(TINY, backend=backend, steps=40, **extra)
+    assert FitConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    trainer = FitTrainer(cfg)
+    kind = TensoRFField if backend == "tensorf" else ProposalSampler
+    assert isinstance(trainer.field if backend == "tensorf" else trainer.grid, kind)
+    if backend == "tensorf":
+        assert trainer.config.tensorf.head == "albedo"
+    before = outputs.evaluate_trainer(trainer)["metrics"]
+    sampler = [p.detach().clone() for p in trainer.grid.parameters()]
+    assert bool(sampler) == (backend == "nerfacto")
+    rows = [trainer.train_step() for _ in range(cfg.steps)]
+    after = outputs.evaluate_trainer(trainer)["metrics"]
+    assert rows[-1]["loss_rgb"] < rows[0]["loss_rgb"]
+    assert after["psnr"] > before["psnr"] + 2.0, (before["psnr"], after["psnr"])
+    # the proposal networks learn (from the interlevel loss only: their histograms are detached)
+    after_sampler = list(trainer.grid.parameters())
+    assert all(not torch.equal(a, b) for a, b in zip(sampler, after_sampler, strict=True))
+
+
+def test_old_fit_folders_read_as_hash_grid_fits():
+    data = TINY.to_dict()
+    for name in ("backend", "tensorf", "proposal", "lambda_interlevel"):
+        data.pop(name)
+    assert FitConfig.from_dict(data) == TINY
 
 
 def test_fit_folder_holds_the_run(fitted, one_torch_thread):

@@ -39,6 +39,7 @@ def tiny_config(method: str, **kw) -> GenerateConfig:
         steps=6,
         batch=1,
         resolution=16,
+        backend="ngp",  # the tiny hash grid (test_backends.py runs the other backends)
         field=TINY_FIELD,
         log_every=2,
         checkpoint_every=3,
@@ -77,6 +78,7 @@ def test_oracle_dreamfusion_recovers_the_cube(one_torch_thread):
     )
     config = GenerateConfig(
         prompt="a red cube",
+        backend="ngp",
         steps=100,
         resolution=32,
         guidance_scale=1.0,

@@ -75,7 +75,7 @@ def free_port() -> int:
 
 def tiny_config(method="dreamfusion", **kw) -> GenerateConfig:
     base = dict(prompt="a red cube", method=method, steps=6, batch=1, resolution=16)
-    base.update(field=TINY_FIELD, log_every=1, checkpoint_every=3)
+    base.update(backend="ngp", field=TINY_FIELD, log_every=1, checkpoint_every=3)
     base.update(kw)
     return GenerateConfig(**base)
 

@@ -48,7 +48,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     step.add_argument("--prompt", default="a red cube", help="a catalogue prompt")
     step.add_argument("--method", choices=cli_runs.METHODS, default="dreamfusion")
-    step.add_argument("--backend", choices=cli_runs.BACKENDS, default="ngp")
+    step.add_argument("--backend", choices=cli_runs.BACKENDS, default=cli_runs.DEFAULT_BACKEND)
     step.add_argument("--steps", type=int, default=30, help="timed steps (median reported)")
     step.add_argument("--warmup", type=int, default=10, help="untimed steps first")
     step.add_argument("--threads", type=int, help="torch threads (default: torch's setting)")

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from warpnerf.methods import METHODS
-from warpnerf.trainer import BACKENDS
+from warpnerf.trainer import BACKENDS, DEFAULT_BACKEND
 
 
 def add_parsers(commands) -> None:
@@ -29,7 +29,7 @@ def add_parsers(commands) -> None:
     gen.add_argument(
         "--backend",
         choices=BACKENDS,
-        default="ngp",
+        default=DEFAULT_BACKEND,
         help="NeRF representation: hash grid + occupancy grid (ngp), + proposal sampling "
         "(nerfacto), or TensoRF's vector-matrix factors (tensorf)",
     )
@@ -67,6 +67,9 @@ def add_parsers(commands) -> None:
     fit.add_argument("--out", help="run folder (default runs/fit-<scene>-s<seed>)")
     fit.add_argument("--steps", type=int)
     fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument(
+        "--backend", choices=BACKENDS, default=DEFAULT_BACKEND, help="as generate's --backend"
+    )
     fit.add_argument("--overwrite", action="store_true")
     fit.add_argument("--quiet", action="store_true")
 
@@ -276,7 +279,7 @@ def _export(args) -> int:
 def _fit(args) -> int:
     from warpnerf.fit import FitConfig, fit
 
-    options = {"scene_id": args.scene, "seed": args.seed}
+    options = {"scene_id": args.scene, "seed": args.seed, "backend": args.backend}
     if args.steps is not None:
         options["steps"] = args.steps
     config = FitConfig(**options)

@@ -32,7 +32,7 @@ import json
 import math
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from dataclasses import field as dc_field
 from pathlib import Path
 
@@ -41,15 +41,20 @@ import torch
 from warpnerf import _checks, outputs, run
 from warpnerf.cameras import generate_rays, sample_training_cameras
 from warpnerf.catalogue import Scene, load_catalogue
-from warpnerf.field import FieldConfig, NeRFField
+from warpnerf.field import FieldConfig
 from warpnerf.ops.sdf_scene import render_scene
 from warpnerf.renderer import RenderConfig, render_rays
 from warpnerf.trainer import (
+    DEFAULT_BACKEND,
     atomic_save,
     atomic_write_text,
+    build_field,
     build_grid,
     build_optimizer,
     load_checkpoint,
+    resolve_backend,
+    sub_configs_from_dict,
+    sub_configs_to_dict,
 )
 
 
@@ -106,9 +111,19 @@ class FitConfig:
     log_every: int = 10
     """Steps between lines of metrics.jsonl."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
-    """The field; its head must be ``albedo`` (the fit renders shaded RGB)."""
+    """The hash-grid field (backends ngp and nerfacto); its head must be ``albedo`` (the fit
+    renders shaded RGB)."""
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     """Sampling and shading of the renderer (the generation defaults)."""
+    backend: str = DEFAULT_BACKEND
+    """The representation, as generation's ``GenerateConfig.backend`` (the same default), so the
+    upper bound is that of the field and sampler a generation run uses."""
+    tensorf: object | None = None
+    """``TensoRFConfig`` (filled with its defaults, albedo head, for the tensorf backend)."""
+    proposal: object | None = None
+    """``ProposalConfig`` (filled with its defaults for nerfacto)."""
+    lambda_interlevel: float = 1.0
+    """Weight of the proposal networks' interlevel loss (nerfacto), as in generation."""
 
     def __post_init__(self) -> None:
         catalogue_scene(self.scene_id)
@@ -133,6 +148,8 @@ class FitConfig:
             raise ValueError(f"field.head must be 'albedo' for a fit, got {self.field.head!r}")
         if not isinstance(self.render, RenderConfig):
             raise TypeError(f"render must be a RenderConfig, got {type(self.render).__name__}")
+        _checks.check_float("lambda_interlevel", self.lambda_interlevel, low=0.0)
+        resolve_backend(self, "albedo")
 
     @property
     def method(self) -> str:
@@ -145,14 +162,15 @@ class FitConfig:
         return catalogue_scene(self.scene_id).prompt
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return sub_configs_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict) -> FitConfig:
         data = dict(data)
+        data.setdefault("backend", "ngp")  # fits from before backends were hash-grid fits
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
-        return cls(**data)
+        return cls(**sub_configs_from_dict(data))
 
 
 class FitTrainer:
@@ -179,7 +197,7 @@ class FitTrainer:
         self.prior = None
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.field = NeRFField(cfg.field, self.generator)
+        self.field = build_field(cfg, self.generator)
         self.cameras = sample_training_cameras(cfg.views, self.generator, resolution=cfg.resolution)
         rgb, opacity, _ = render_scene(self.scene, self.cameras, cfg.resolution)
         pixels = cfg.resolution**2
@@ -189,8 +207,8 @@ class FitTrainer:
         self.origins = origins.reshape(cfg.views, pixels, 3)
         self.directions = directions.reshape(cfg.views, pixels, 3)
         self.lights = self.cameras.light_directions.float()
-        self.grid = build_grid(cfg)
-        self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp)
+        self.grid = build_grid(cfg, self.generator)
+        self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp, self.grid)
         self.background = torch.ones(3)
         self.step = 0
         self.elapsed_s = 0.0  #: seconds in train_step (``run.train`` counts them)
@@ -234,6 +252,8 @@ class FitTrainer:
         loss = loss_rgb
         if cfg.lambda_opacity:
             loss = loss + cfg.lambda_opacity * loss_opacity
+        if cfg.lambda_interlevel and out.interlevel is not None:
+            loss = loss + cfg.lambda_interlevel * out.interlevel
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

@@ -40,6 +40,9 @@ DEFAULT_STEPS = {"dreamfusion": 800, "latent-nerf": 400}
 #: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
 #: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
 BACKENDS = ("ngp", "nerfacto", "tensorf")
+#: The default representation: TensoRF 4/12 beat the hash grid on the ten catalogue prompts with
+#: both methods at a fraction of the step time (docs/results.md).
+DEFAULT_BACKEND = "tensorf"
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,7 @@ class GenerateConfig:
     """Steps between lines of metrics.jsonl."""
     cameras: CameraRanges = TRAINING_RANGES
     """The box the step's cameras are drawn from (default: the benchmark's training box)."""
-    backend: str = "ngp"
+    backend: str = DEFAULT_BACKEND
     """The representation, one of ``BACKENDS``: ``ngp`` and ``nerfacto`` use ``field``,
     ``tensorf`` uses ``tensorf``; ``ngp`` and ``tensorf`` sample through the occupancy grid,
     ``nerfacto`` through the proposal networks of ``proposal``."""
@@ -141,55 +144,74 @@ class GenerateConfig:
         _checks.check_int("log_every", self.log_every, low=1)
         for name in ("lambda_interlevel", "lambda_distortion", "lambda_tv", "lambda_l1"):
             _checks.check_float(name, getattr(self, name), low=0.0)
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         head = "albedo" if self.method == "dreamfusion" else "latent"
         if self.field.head != head:
             object.__setattr__(self, "field", replace(self.field, head=head))
-        if self.backend == "tensorf":
-            from warpnerf.tensorf import TensoRFConfig
-
-            tcfg = self.tensorf if self.tensorf is not None else TensoRFConfig()
-            if not isinstance(tcfg, TensoRFConfig):
-                raise TypeError(f"tensorf must be a TensoRFConfig, got {type(tcfg).__name__}")
-            if tcfg.head != head or tcfg.latent_channels != self.field.latent_channels:
-                tcfg = replace(tcfg, head=head, latent_channels=self.field.latent_channels)
-            object.__setattr__(self, "tensorf", tcfg)
-        elif self.tensorf is not None:
-            raise ValueError(f"tensorf options need backend 'tensorf', got {self.backend!r}")
-        if self.backend == "nerfacto":
-            from warpnerf.proposal import ProposalConfig
-
-            pcfg = self.proposal if self.proposal is not None else ProposalConfig()
-            if not isinstance(pcfg, ProposalConfig):
-                raise TypeError(f"proposal must be a ProposalConfig, got {type(pcfg).__name__}")
-            object.__setattr__(self, "proposal", pcfg)
-        elif self.proposal is not None:
-            raise ValueError(f"proposal options need backend 'nerfacto', got {self.backend!r}")
+        resolve_backend(self, head)
 
     @classmethod
     def from_dict(cls, data: dict) -> GenerateConfig:
         data = dict(data)
+        data.setdefault("backend", "ngp")  # run folders from before backends were hash-grid runs
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
         data["cameras"] = CameraRanges(**{k: tuple(v) for k, v in data["cameras"].items()})
-        if data.get("tensorf") is not None:
-            from warpnerf.tensorf import TensoRFConfig
-
-            data["tensorf"] = TensoRFConfig.from_dict(data["tensorf"])
-        if data.get("proposal") is not None:
-            from warpnerf.proposal import ProposalConfig
-
-            data["proposal"] = ProposalConfig.from_dict(data["proposal"])
-        return cls(**data)
+        return cls(**sub_configs_from_dict(data))
 
     def to_dict(self) -> dict:
-        data = asdict(self)
-        for name in ("tensorf", "proposal"):
-            value = getattr(self, name)
-            data[name] = None if value is None else value.to_dict()
-        return data
+        return sub_configs_to_dict(self)
+
+
+def resolve_backend(cfg, head: str) -> None:
+    """Check ``cfg.backend`` and fill (or check) its sub-config on the frozen dataclass ``cfg``
+    (a ``GenerateConfig`` or a ``FitConfig``): ``tensorf`` gets a ``TensoRFConfig`` with the
+    given head and ``cfg.field``'s latent channels, ``nerfacto`` a ``ProposalConfig``; the other
+    backends must not carry them."""
+    if cfg.backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {cfg.backend!r}")
+    if cfg.backend == "tensorf":
+        from warpnerf.tensorf import TensoRFConfig
+
+        tcfg = cfg.tensorf if cfg.tensorf is not None else TensoRFConfig()
+        if not isinstance(tcfg, TensoRFConfig):
+            raise TypeError(f"tensorf must be a TensoRFConfig, got {type(tcfg).__name__}")
+        if tcfg.head != head or tcfg.latent_channels != cfg.field.latent_channels:
+            tcfg = replace(tcfg, head=head, latent_channels=cfg.field.latent_channels)
+        object.__setattr__(cfg, "tensorf", tcfg)
+    elif cfg.tensorf is not None:
+        raise ValueError(f"tensorf options need backend 'tensorf', got {cfg.backend!r}")
+    if cfg.backend == "nerfacto":
+        from warpnerf.proposal import ProposalConfig
+
+        pcfg = cfg.proposal if cfg.proposal is not None else ProposalConfig()
+        if not isinstance(pcfg, ProposalConfig):
+            raise TypeError(f"proposal must be a ProposalConfig, got {type(pcfg).__name__}")
+        object.__setattr__(cfg, "proposal", pcfg)
+    elif cfg.proposal is not None:
+        raise ValueError(f"proposal options need backend 'nerfacto', got {cfg.backend!r}")
+
+
+def sub_configs_from_dict(data: dict) -> dict:
+    """``data`` (a config's dict) with its ``tensorf`` / ``proposal`` dicts made configs."""
+    if data.get("tensorf") is not None:
+        from warpnerf.tensorf import TensoRFConfig
+
+        data["tensorf"] = TensoRFConfig.from_dict(data["tensorf"])
+    if data.get("proposal") is not None:
+        from warpnerf.proposal import ProposalConfig
+
+        data["proposal"] = ProposalConfig.from_dict(data["proposal"])
+    return data
+
+
+def sub_configs_to_dict(cfg) -> dict:
+    """``asdict(cfg)`` with its ``tensorf`` / ``proposal`` configs as their own dicts."""
+    data = asdict(cfg)
+    for name in ("tensorf", "proposal"):
+        value = getattr(cfg, name)
+        data[name] = None if value is None else value.to_dict()
+    return data
 
 
 def build_field(cfg, generator: torch.Generator | None = None):
@@ -357,9 +379,7 @@ class Trainer:
         self.optimizer.step()
         self.grid.update(step, self.field.density, cfg.render.step_size, gen)
         self.step += 1
-        self.schedule.observe(
-            step, occupied=self.grid.occupied_fraction, total_steps=cfg.steps
-        )
+        self.schedule.observe(step, occupied=self.grid.occupied_fraction, total_steps=cfg.steps)
         return {
             "step": self.step,
             "loss": float(loss.detach()),

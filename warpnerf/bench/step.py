@@ -89,7 +89,7 @@ def _backward_group(node: str) -> str:
 def bench_step(
     prompt: str = "a red cube",
     method: str = "dreamfusion",
-    backend: str = "ngp",
+    backend: str | None = None,
     steps: int = 30,
     warmup: int = 10,
     threads: int | None = None,
@@ -98,7 +98,8 @@ def bench_step(
     """Profile ``steps`` training steps after ``warmup`` (module docstring).
 
     Args:
-        prompt: a prompt the embedded prior knows. method, backend: as ``generate``'s.
+        prompt: a prompt the embedded prior knows. method, backend: as ``generate``'s (None:
+            ``DEFAULT_BACKEND``).
         steps: timed steps (>= 1). warmup: untimed steps first (>= 0; compiles, grid warm-up).
         threads: torch threads (default: torch's current setting).
         **overrides: other ``GenerateConfig`` fields.
@@ -110,7 +111,9 @@ def bench_step(
     """
     from warpnerf import renderer, sds
     from warpnerf.prior.interface import load_prior
-    from warpnerf.trainer import GenerateConfig, Trainer
+    from warpnerf.trainer import DEFAULT_BACKEND, GenerateConfig, Trainer
+
+    backend = DEFAULT_BACKEND if backend is None else backend
 
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
