@@ -200,6 +200,7 @@ def _cli(argv, capsys) -> tuple[int, str]:
         (["generate", "a red cube", "--steps", "0"], "steps must be in [1"),
         (["generate", "a red cube", "--method", "nerf"], "invalid choice: 'nerf'"),
         (["generate", "a red cube", "--t-schedule", "cosine"], "unknown t schedule"),
+        (["generate", "a red cube", "--lr-decay", "2"], "lr_decay must be"),
     ],
 )
 def test_generate_bad_input_is_one_line_exit_2(argv, message, capsys, tmp_path):
@@ -324,3 +325,22 @@ def test_evaluate_and_export_commands(tiny_runs, tmp_path, capsys):
         assert code == 0, err
     code, err = _cli(["export", str(out), "--mesh", str(tmp_path / "m.stl")], capsys)
     assert code == 2 and ".ply or .obj" in err
+
+
+def test_lr_decay_scales_every_group_exponentially(prior, one_torch_thread):
+    """lr(step) = lr * lr_decay ** (step / steps) in every Adam group, set before each step
+    (so a resumed run, whose optimizer state holds the last lr, continues the same curve)."""
+    config = tiny_config("latent-nerf", steps=4, lr_decay=0.1)
+    trainer = Trainer(config, prior)
+    base = [g["lr"] for g in trainer.optimizer.param_groups]
+    assert base == [config.lr, config.lr_mlp]
+    for step in range(config.steps):
+        trainer.train_step()
+        for group, lr in zip(trainer.optimizer.param_groups, base, strict=True):
+            assert group["lr"] == pytest.approx(lr * 0.1 ** (step / 4), rel=1e-12)
+    constant = Trainer(tiny_config("latent-nerf", steps=2), prior)
+    constant.train_step()
+    assert [g["lr"] for g in constant.optimizer.param_groups] == base
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="lr_decay"):
+            tiny_config("latent-nerf", lr_decay=bad)

@@ -39,6 +39,9 @@ def add_parsers(commands) -> None:
     gen.add_argument("--prior", help="diffusers prior folder (default: the embedded prior)")
     gen.add_argument("--t-schedule", help="max-t schedule: constant, constant:V, linear:END, ...")
     gen.add_argument("--guidance", type=float, help="classifier-free guidance scale of SDS")
+    gen.add_argument(
+        "--lr-decay", type=float, help="learning-rate factor over the run, exponential (0, 1]"
+    )
     gen.add_argument("--batch", type=int, help="cameras per step")
     gen.add_argument("--resolution", type=int, help="DreamFusion render side")
     gen.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -125,6 +128,7 @@ def _generate(args) -> int:
             ("steps", "steps"),
             ("t_schedule", "t_schedule"),
             ("guidance", "guidance_scale"),
+            ("lr_decay", "lr_decay"),
             ("batch", "batch"),
             ("resolution", "resolution"),
         ):

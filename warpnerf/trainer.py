@@ -77,6 +77,9 @@ class GenerateConfig:
     """Adam learning rate of the hash table."""
     lr_mlp: float = 1e-3
     """Adam learning rate of the MLP."""
+    lr_decay: float = 1.0
+    """Factor every learning rate is multiplied by over the run, exponentially in the step:
+    ``lr(step) = lr * lr_decay ** (step / steps)`` (1: constant)."""
     lambda_opacity: float = 0.0
     """Weight of the opacity sparsity regulariser."""
     lambda_entropy: float = 1e-2
@@ -135,6 +138,7 @@ class GenerateConfig:
         _checks.check_int("resolution", self.resolution, low=4, high=512)
         for name in ("lr", "lr_mlp"):
             _checks.check_float(name, getattr(self, name), positive=True)
+        _checks.check_float("lr_decay", self.lr_decay, positive=True, high=1.0)
         for name in ("lambda_opacity", "lambda_entropy", "lambda_orientation"):
             _checks.check_float(name, getattr(self, name), low=0.0)
         _checks.check_int("grid_resolution", self.grid_resolution, low=8, high=512)
@@ -285,6 +289,7 @@ class Trainer:
         self.field = build_field(cfg, self.generator)
         self.grid = build_grid(cfg, self.generator)
         self.optimizer = build_optimizer(self.field, cfg.lr, cfg.lr_mlp, self.grid)
+        self._base_lrs = [group["lr"] for group in self.optimizer.param_groups]
         if cfg.method == "dreamfusion":
             self.background = torch.ones(3)
         else:
@@ -376,6 +381,9 @@ class Trainer:
             loss = loss + cfg.lambda_l1 * self.field.l1_density()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        scale = cfg.lr_decay ** (step / cfg.steps)
+        for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
+            group["lr"] = base * scale
         self.optimizer.step()
         self.grid.update(step, self.field.density, cfg.render.step_size, gen)
         self.step += 1
