@@ -174,6 +174,10 @@ def test_reduced_schedules_experiment_runs_reports_and_resumes(tmp_path, one_tor
         assert [p["step"] for p in r["curve"]] == [1, 2]  # scored along the way and at the end
         assert r["curve"][-1]["iou"] == r["metrics"]["iou"]
         assert r["parameters"] > 0 and r["s_per_step"] > 0
+        folder = out / "runs" / r["key"]  # a generate run's folder: its log and checkpoint
+        rows = [json.loads(x) for x in (folder / "metrics.jsonl").read_text().splitlines()]
+        assert [row["step"] for row in rows] == [2] and "loss" in rows[0]
+        assert (folder / "checkpoint.pt").exists()
     table = (out / "table.md").read_text()
     for name in ("0.98", "0.75", "0.5", "0.25", "adaptive"):
         assert f"| {name} |" in table

@@ -245,21 +245,22 @@ def execute_run(spec: dict, folder: str, threads: int = 1, shared_process: bool 
     trainer, _ = run.prepare(config, folder, overwrite=True)
     run._start_folder(folder, trainer, False, [])
     eval_every = spec.get("eval_every")
-    curve, times = [], []
+    curve = []
     curve_s = 0.0  # scoring along the way is the experiment's cost, not the run's
+
+    def score_along(trainer, record, log) -> None:  # a run.train hook: outside the step times
+        nonlocal curve_s
+        step = trainer.step
+        if record is None or not eval_every or step % eval_every or step >= config.steps:
+            return
+        t1 = time.perf_counter()
+        curve.append({"step": step, **_headline(outputs.evaluate_trainer(trainer)["metrics"])})
+        curve_s += time.perf_counter() - t1
+
     start = time.perf_counter()
-    while trainer.step < config.steps:
-        t0 = time.perf_counter()
-        trainer.train_step()
-        times.append(time.perf_counter() - t0)
-        if eval_every and trainer.step % eval_every == 0 and trainer.step < config.steps:
-            t1 = time.perf_counter()
-            metrics = outputs.evaluate_trainer(trainer)["metrics"]
-            curve.append({"step": trainer.step, **_headline(metrics)})
-            curve_s += time.perf_counter() - t1
-    train_s = time.perf_counter() - start - curve_s
-    trainer.elapsed_s = train_s
-    trainer.save(folder / run.CHECKPOINT)
+    # run.train: the run folder's metrics.jsonl rows and checkpoints, as a generate run's
+    times = run.train(trainer, folder, [], progress=False, hook=score_along)
+    train_s = sum(times)
     evaluation = outputs.evaluate_trainer(trainer)
     metrics = evaluation["metrics"]
     if eval_every:
