@@ -118,6 +118,17 @@ def init_hash_table(
     return table.to(device)
 
 
+def _run_lanes(lane, device, threaded: bool) -> None:
+    """``lane(0)`` and ``lane(1)``: at once on two host threads when ``threaded``, else in turn
+    (the kernels' module loaded first, so the threads never race to compile it)."""
+    _wp.load_module(kernels, str(device))
+    if threaded:
+        _wp.run_parallel([lambda: lane(0), lambda: lane(1)])
+    else:
+        lane(0)
+        lane(1)
+
+
 def _launch_levels(kernel, config: HashGridConfig, head: list, tail, threaded: bool) -> None:
     """Launch ``kernel`` once per level over all points (``head[0]``, the positions).
 
@@ -133,12 +144,7 @@ def _launch_levels(kernel, config: HashGridConfig, head: list, tail, threaded: b
             args = [*head, level, res, hashed, config.table_size - 1, *tail(k)]
             wp.launch(kernel, dim=pos.shape[0], inputs=args, device=pos.device, record_tape=False)
 
-    _wp.load_module(kernels, str(pos.device))
-    if threaded:
-        _wp.run_parallel([lambda: lane(0), lambda: lane(1)])
-    else:
-        lane(0)
-        lane(1)
+    _run_lanes(lane, pos.device, threaded)
 
 
 def _encode(pos: wp.array, table: wp.array, out: wp.array, config: HashGridConfig, threaded: bool):
@@ -167,12 +173,7 @@ def _encode(pos: wp.array, table: wp.array, out: wp.array, config: HashGridConfi
                     single, dim=pos.shape[0], inputs=args, device=pos.device, record_tape=False
                 )
 
-    _wp.load_module(kernels, str(pos.device))
-    if threaded:
-        _wp.run_parallel([lambda: lane(0), lambda: lane(1)])
-    else:
-        lane(0)
-        lane(1)
+    _run_lanes(lane, pos.device, threaded)
 
 
 def _encode_backward(
