@@ -97,18 +97,15 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "bench" and args.target == "step":
         from warpnerf.bench.step import main as bench_step
 
-        try:
-            return bench_step(
-                as_json=args.json,
-                prompt=args.prompt,
-                method=args.method,
-                backend=args.backend,
-                steps=args.steps,
-                warmup=args.warmup,
-                threads=args.threads,
-            )
-        except ValueError as err:
-            raise UsageError(str(err)) from None
+        return bench_step(
+            as_json=args.json,
+            prompt=args.prompt,
+            method=args.method,
+            backend=args.backend,
+            steps=args.steps,
+            warmup=args.warmup,
+            threads=args.threads,
+        )
     if args.command == "experiments":
         from warpnerf import cli_experiments
 

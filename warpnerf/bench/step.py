@@ -164,8 +164,8 @@ def bench_step(
         if event.name.startswith(_NODE):
             backward[_backward_group(event.name[len(_NODE) :])] += event.cpu_time_total * 1e-6
     seconds = dict(timers.seconds)
-    inside = sum(seconds.get(k, 0.0) for k in ("vae encode", "march", "field", "normals"))
-    inside += seconds.get("composite", 0.0)
+    parts = ("vae encode", "march", "field", "normals", "composite")  # inside the render
+    inside = sum(seconds.get(k, 0.0) for k in parts)
     phases = {k: v for k, v in seconds.items() if k != "render"}
     phases["render other"] = max(seconds.get("render", 0.0) - inside, 0.0)
     phases["other"] = max(sum(totals) - sum(phases.values()), 0.0)
