@@ -227,6 +227,8 @@ def test_points_are_checked():
         (dict(blob_density=-1.0), ValueError, "blob_density"),
         (dict(blob_density=float("nan")), ValueError, "blob_density"),
         (dict(blob_radius=0.0), ValueError, "blob_radius"),
+        (dict(blob_outer_slope=-0.1), ValueError, "blob_outer_slope"),
+        (dict(blob_outer_slope=1.5), ValueError, "blob_outer_slope"),
         (dict(aabb=(0.0, 0.0, 0.0, 1.0, 1.0)), ValueError, "aabb"),
         (dict(aabb=(0.0, 1.0, 0.0, 1.0, 1.0, 1.0)), ValueError, "aabb"),
     ],

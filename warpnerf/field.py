@@ -56,12 +56,22 @@ def trunc_exp(x: torch.Tensor) -> torch.Tensor:
     return _TruncExp.apply(x)
 
 
-def density_blob(points: torch.Tensor, density: float, radius: float) -> torch.Tensor:
+def density_blob(
+    points: torch.Tensor, density: float, radius: float, outer_slope: float = 1.0
+) -> torch.Tensor:
     """[M] Magic3D's linear blob ``density * (1 - |x| / radius)``, the pre-activation offset that
-    starts every field (and nerfacto's proposals) from a ball at the centre; zeros for 0."""
+    starts every field (and nerfacto's proposals) from a ball at the centre; zeros for 0.
+
+    Beyond ``radius`` the offset falls ``outer_slope`` times as steeply (1: Magic3D's one line).
+    The ball's size and the price of density far out are then separate choices: at the default
+    radius 0.5 the linear blob puts -10 on the pre-activation at |x| = 1, where the cone's base
+    lies, which score distillation does not overcome in a run."""
     if density == 0.0:
         return torch.zeros(points.shape[0], dtype=points.dtype, device=points.device)
-    return density * (1.0 - torch.linalg.vector_norm(points, dim=-1) / radius)
+    inside = 1.0 - torch.linalg.vector_norm(points, dim=-1) / radius
+    if outer_slope != 1.0:
+        inside = torch.where(inside < 0.0, outer_slope * inside, inside)
+    return density * inside
 
 
 def check_head_and_density(cfg) -> None:
@@ -77,6 +87,7 @@ def check_head_and_density(cfg) -> None:
         )
     _checks.check_float("blob_density", cfg.blob_density, low=0.0)
     _checks.check_float("blob_radius", cfg.blob_radius, positive=True)
+    _checks.check_float("blob_outer_slope", cfg.blob_outer_slope, low=0.0, high=1.0)
 
 
 @dataclass(frozen=True)
@@ -103,6 +114,8 @@ class FieldConfig:
     """Blob offset of the density pre-activation at the centre (0: no blob)."""
     blob_radius: float = 0.5
     """Radius where the blob's offset crosses zero, world units (> 0)."""
+    blob_outer_slope: float = 1.0
+    """How steeply the blob falls beyond ``blob_radius``, relative to inside (``density_blob``)."""
     aabb: tuple[float, ...] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
     """The scene box mapped to the encoding's unit cube."""
     bf16: bool = True
@@ -169,7 +182,8 @@ class NeRFField(nn.Module):
 
     def blob(self, points: torch.Tensor) -> torch.Tensor:
         """[M] the density blob's pre-activation offset at world points [M, 3]."""
-        return density_blob(points, self.config.blob_density, self.config.blob_radius)
+        cfg = self.config
+        return density_blob(points, cfg.blob_density, cfg.blob_radius, cfg.blob_outer_slope)
 
     def _raw(self, points: torch.Tensor) -> torch.Tensor:
         _checks.check_tensor("points", points, shape=[None, 3], dtypes=[torch.float32])

@@ -118,20 +118,108 @@ def latent_nerf_latents(
     *,
     background: torch.Tensor,
     render: RenderConfig,
+    opacity_gain: float = 1.0,
+    resolution: int | None = None,
 ) -> tuple[torch.Tensor, ImageRender]:
-    """Render the latent head at the prior's latent size over ``background`` ([C] or [h, w, C],
-    e.g. ``white_latent``); returns latents [B, C, h, w] (channels first, as the UNet takes
-    them) and the render."""
+    """Render the latent head at ``resolution`` (default: the prior's latent size) over
+    ``background`` ([C] or [h, w, C], e.g. ``white_latent``) and blend the two with the
+    VAE-calibrated opacity of ``gain_opacity``; returns latents [B, C, h, w] (channels first,
+    as the UNet takes them) and the render (whose ``opacity`` is the field's own)."""
+    side = prior.latent_size if resolution is None else resolution
+    n = len(cameras)
     out = render_images(
         field,
         grid,
         cameras,
-        resolution=prior.latent_size,
+        resolution=side,
         shading="albedo",
-        background=per_ray_background(background, len(cameras)),
+        background=per_ray_background(background, n),
         config=render,
     )
-    return out.image.permute(0, 3, 1, 2), out
+    image = out.image
+    if opacity_gain != 1.0:
+        bg = background.reshape(-1, background.shape[-1]).expand(side * side, -1)
+        bg = bg.reshape(1, side, side, -1)
+        image = gain_opacity(image, out.opacity, bg, opacity_gain)
+    return image.permute(0, 3, 1, 2), out
+
+
+def gain_opacity(
+    image: torch.Tensor, opacity: torch.Tensor, background: torch.Tensor, gain: float
+) -> torch.Tensor:
+    """Re-blend a composited latent image with the opacity ``1 - (1 - A)^gain``.
+
+    A VAE encoder does not blend linearly: the latent of a patch that an object covers by a
+    fraction c lies ``1 - (1 - c)^k`` of the way from the background's latent to the object's
+    (k about 2 for the embedded prior, ``measure_opacity_gain``), far more than c. A latent head
+    composited linearly must then over-cover every edge patch to match, and its silhouette grows
+    by about half a latent pixel. This blend puts the VAE's curve into the render instead:
+    the object's un-premultiplied latent ``(image - (1 - A) bg) / A`` weighted by
+    ``1 - (1 - A)^gain``, the background by ``(1 - A)^gain``. Differentiable; ``gain = 1`` is the
+    identity.
+
+    Args:
+        image: [N, H, W, C] latents composited over ``background``.
+        opacity: [N, H, W] their accumulated opacity A in [0, 1].
+        background: [C], [H, W, C] or [1, H, W, C] the background latents.
+        gain: the exponent k >= 1.
+    """
+    _checks.check_float("gain", gain, low=1.0)
+    a = opacity.clamp(0.0, 1.0)[..., None]
+    clear = 1.0 - a
+    premultiplied = image - clear * background
+    # (1 - (1 - A)^k) / A, which tends to k as A -> 0
+    small = a < 1e-4
+    a_safe = torch.where(small, torch.ones_like(a), a)
+    covered = -torch.expm1(gain * torch.log1p(-a.clamp(max=1.0 - 1e-7)))
+    scale = torch.where(small, torch.full_like(a, gain), covered / a_safe)
+    return scale * premultiplied + clear.pow(gain) * background
+
+
+def measure_opacity_gain(
+    prior, scenes=None, gains: torch.Tensor | None = None, num_threads: int = 2
+) -> float:
+    """The exponent k of ``gain_opacity`` that fits ``prior``'s VAE encoder best (least squares).
+
+    Every scene (default: the whole catalogue) is rendered at the 8 evaluation cameras at the
+    prior's image size and encoded. In each view, a latent pixel's object fraction is its
+    latent's projection onto the line from the white latent to the mean latent of the fully
+    covered pixels, clamped to [0, 1]; its coverage c is the ground-truth opacity averaged over
+    the pixel's patch. The gain minimises the squared error of ``1 - (1 - c)^k`` against the
+    object fraction over the edge pixels (0.02 < c < 0.98), searched over ``gains`` (default
+    1 to 6 in steps of 0.05). A VAE that blended linearly would give 1.
+
+    Returns:
+        The best gain (float).
+    """
+    from warpnerf.catalogue import load_catalogue
+    from warpnerf.evaluate import ground_truth
+
+    scenes = load_catalogue().scenes if scenes is None else scenes
+    gains = torch.arange(1.0, 6.0001, 0.05, dtype=torch.float64) if gains is None else gains
+    s = prior.latent_scale
+    white = white_latent(prior).permute(2, 0, 1).double()  # [C, h, w]
+    coverage, fraction = [], []
+    for scene in scenes:
+        gt = ground_truth(scene, resolution=prior.image_size, num_threads=num_threads)
+        with torch.no_grad():
+            latents = prior.encode_image(gt.rgb.to(prior.device).float()).double().cpu()
+        cover = F.avg_pool2d(gt.opacity.double()[:, None], s)[:, 0]  # [N, h, w]
+        for z, c in zip(latents, cover, strict=True):
+            full = c > 0.999
+            edge = (c > 0.02) & (c < 0.98)
+            if int(full.sum()) < 3 or not bool(edge.any()):
+                continue
+            axis = z[:, full].mean(dim=1)[:, None, None] - white  # [C, h, w]
+            frac = ((z - white) * axis).sum(0) / (axis**2).sum(0).clamp_min(1e-12)
+            coverage.append(c[edge])
+            fraction.append(frac[edge].clamp(0.0, 1.0))
+    if not coverage:
+        raise ValueError("scenes gave no partly covered latent pixels to measure the gain on")
+    c, frac = torch.cat(coverage), torch.cat(fraction)
+    model = 1.0 - (1.0 - c[None, :]) ** gains[:, None]  # [G, P]
+    errors = ((model - frac[None, :]) ** 2).mean(dim=1)
+    return float(gains[int(errors.argmin())])
 
 
 def white_latent(prior, side: int | None = None) -> torch.Tensor:

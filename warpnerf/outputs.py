@@ -57,11 +57,17 @@ def render_views(trainer, cameras: Cameras, shading: str = "lambertian", chunk: 
         else:
             prior = trainer.prior
             side = cams.resolution // prior.latent_scale
-            background = methods.per_ray_background(white_latent(prior, side), len(cams))
-            lat = render_images(
-                field, grid, cams, resolution=side, background=background, config=cfg.render
+            latents, _ = methods.latent_nerf_latents(
+                field,
+                grid,
+                cams,
+                prior,
+                background=white_latent(prior, side),
+                render=cfg.render,
+                opacity_gain=cfg.latent_opacity_gain,
+                resolution=side,
             )
-            rgbs.append(prior.decode_latents(lat.image.permute(0, 3, 1, 2)).float().clamp(0, 1))
+            rgbs.append(prior.decode_latents(latents).float().clamp(0, 1))
             opacities.append(render_images(field, grid, cams, config=cfg.render).opacity)
     albedo = torch.cat(albedos) if albedos else None
     return Views(torch.cat(rgbs), torch.cat(opacities).clamp(0, 1), albedo)

@@ -77,6 +77,8 @@ class TensoRFConfig:
     """Blob offset of the density pre-activation at the centre (0: no blob)."""
     blob_radius: float = 0.5
     """Radius where the blob's offset crosses zero, world units (> 0)."""
+    blob_outer_slope: float = 1.0
+    """How steeply the blob falls beyond ``blob_radius``, relative to inside (``density_blob``)."""
     density_shift: float = 0.0
     """Constant added to the density pre-activation (module docstring: 0 with the blob)."""
     init_scale: float = 0.1
@@ -187,7 +189,8 @@ class TensoRFField(nn.Module):
     # ------------------------------------------------------------------ evaluation
     def blob(self, points: torch.Tensor) -> torch.Tensor:
         """[M] the density blob's pre-activation offset at world points [M, 3]."""
-        return density_blob(points, self.config.blob_density, self.config.blob_radius)
+        cfg = self.config
+        return density_blob(points, cfg.blob_density, cfg.blob_radius, cfg.blob_outer_slope)
 
     def _unit(self, points: torch.Tensor) -> torch.Tensor:
         _checks.check_tensor("points", points, shape=[None, 3], dtypes=[torch.float32])

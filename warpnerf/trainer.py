@@ -110,6 +110,9 @@ class GenerateConfig:
     """Weight of the TensoRF planes' total variation (tensorf)."""
     lambda_l1: float = 0.0
     """Weight of the L1 norm of TensoRF's density factors (tensorf)."""
+    latent_opacity_gain: float = 1.0
+    """Latent-NeRF: the exponent k of the VAE-calibrated blend ``methods.gain_opacity`` (1: the
+    linear blend)."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
@@ -148,6 +151,7 @@ class GenerateConfig:
         _checks.check_int("log_every", self.log_every, low=1)
         for name in ("lambda_interlevel", "lambda_distortion", "lambda_tv", "lambda_l1"):
             _checks.check_float(name, getattr(self, name), low=0.0)
+        _checks.check_float("latent_opacity_gain", self.latent_opacity_gain, low=1.0, high=16.0)
         head = "albedo" if self.method == "dreamfusion" else "latent"
         if self.field.head != head:
             object.__setattr__(self, "field", replace(self.field, head=head))
@@ -332,6 +336,7 @@ class Trainer:
             self.prior,
             background=self.background,
             render=cfg.render,
+            opacity_gain=cfg.latent_opacity_gain,
         )
 
     def train_step(self) -> dict:

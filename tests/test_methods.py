@@ -1,0 +1,93 @@
+"""What each method hands to SDS: the VAE-calibrated latent blend (``gain_opacity``), its
+measured gain (``measure_opacity_gain``) and the density blob's outer slope."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from warpnerf import methods
+from warpnerf.catalogue import load_catalogue
+from warpnerf.field import density_blob
+from warpnerf.prior.interface import load_prior
+
+
+def _composite(feature, opacity, background):
+    """A latent image composited linearly: A * feature + (1 - A) * background."""
+    a = opacity[..., None]
+    return a * feature + (1.0 - a) * background
+
+
+@pytest.mark.parametrize("gain", [1.0, 2.0, 3.5])
+def test_gain_opacity_is_the_calibrated_blend_of_the_object_latent(gain):
+    g = torch.Generator().manual_seed(0)
+    feature = torch.randn(2, 5, 5, 4, generator=g, dtype=torch.float64)
+    background = torch.randn(5, 5, 4, generator=g, dtype=torch.float64)
+    opacity = torch.rand(2, 5, 5, generator=g, dtype=torch.float64)
+    opacity[0, 0, 0], opacity[0, 0, 1], opacity[0, 0, 2] = 0.0, 1.0, 1e-6
+    image = _composite(feature, opacity, background)
+    out = methods.gain_opacity(image, opacity, background, gain)
+    covered = (1.0 - (1.0 - opacity) ** gain)[..., None]
+    want = covered * feature + (1.0 - covered) * background
+    assert torch.allclose(out, want, atol=1e-9)
+    if gain == 1.0:
+        assert torch.allclose(out, image, atol=1e-12)
+
+
+def test_gain_opacity_gradient_matches_finite_differences_down_to_zero_opacity():
+    g = torch.Generator().manual_seed(1)
+    background = torch.randn(3, 3, 2, generator=g, dtype=torch.float64)
+    feature = torch.randn(1, 3, 3, 2, generator=g, dtype=torch.float64)
+    opacity = torch.rand(1, 3, 3, generator=g, dtype=torch.float64) * 0.9 + 0.05
+    opacity[0, 0, 0] = 1e-5  # below the small-opacity branch's switch
+    premultiplied = (opacity[..., None] * feature).requires_grad_()
+    alpha = opacity.clone().requires_grad_()
+
+    def blend(p, a):
+        image = p + (1.0 - a[..., None]) * background
+        return methods.gain_opacity(image, a, background, 2.0)
+
+    assert torch.autograd.gradcheck(blend, (premultiplied, alpha), atol=1e-6)
+
+
+class _PoolingPrior:
+    """A prior whose 'VAE' averages 4x4 patches: a linear encoder, whose gain must be 1."""
+
+    latent_scale = 4
+    image_size = 64
+    latent_size = 16
+    device = torch.device("cpu")
+
+    def encode_image(self, rgb):
+        return F.avg_pool2d(rgb.permute(0, 3, 1, 2), 4)
+
+
+def test_a_linear_encoder_measures_gain_one():
+    scenes = load_catalogue().scenes[:4]
+    assert methods.measure_opacity_gain(_PoolingPrior(), scenes, num_threads=1) <= 1.2
+
+
+def test_the_embedded_vae_blends_edges_with_a_gain_about_two():
+    """The embedded VAE's latent of a patch covered by c lies ~1 - (1 - c)^2 of the way to the
+    object's (measured 2.1 over the catalogue), so the default gain is 2."""
+    scenes = [load_catalogue().scene(i) for i in ("cube", "sphere", "frog")]
+    gain = methods.measure_opacity_gain(load_prior(), scenes, num_threads=1)
+    assert 1.6 <= gain <= 2.8
+
+
+def test_gain_opacity_rejects_gains_below_one():
+    with pytest.raises(ValueError, match="gain"):
+        methods.gain_opacity(torch.zeros(1, 1, 1, 4), torch.zeros(1, 1, 1), torch.zeros(4), 0.5)
+
+
+def test_blob_outer_slope_bends_the_line_at_the_radius_only():
+    r = torch.linspace(0.0, 1.7, 35, dtype=torch.float64)
+    points = torch.stack([r, torch.zeros_like(r), torch.zeros_like(r)], dim=-1)
+    linear = density_blob(points, 10.0, 0.5)
+    bent = density_blob(points, 10.0, 0.5, 0.4)
+    inside = r <= 0.5
+    assert torch.equal(bent[inside], linear[inside])
+    assert torch.allclose(bent[~inside], 0.4 * linear[~inside])
+    at_one = torch.tensor([[0.6, 0.0, 0.8]], dtype=torch.float64)  # |x| = 1, the cone's base
+    assert torch.allclose(density_blob(at_one, 10.0, 0.5, 0.4), torch.tensor([-4.0]).double())
