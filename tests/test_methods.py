@@ -91,3 +91,24 @@ def test_blob_outer_slope_bends_the_line_at_the_radius_only():
     assert torch.allclose(bent[~inside], 0.4 * linear[~inside])
     at_one = torch.tensor([[0.6, 0.0, 0.8]], dtype=torch.float64)  # |x| = 1, the cone's base
     assert torch.allclose(density_blob(at_one, 10.0, 0.5, 0.4), torch.tensor([-4.0]).double())
+
+
+def test_latent_nerf_latents_apply_the_gain_over_the_white_latent():
+    from warpnerf.cameras import evaluation_cameras
+    from warpnerf.trainer import GenerateConfig, Trainer
+
+    prior = load_prior()
+    cfg = GenerateConfig(prompt="a red cube", method="latent-nerf", backend="tensorf", steps=1)
+    trainer = Trainer(cfg, prior)
+    cams = evaluation_cameras()[:2]
+    args = (trainer.field, trainer.grid, cams, prior)
+    kw = dict(background=trainer.background, render=cfg.render)
+    with torch.no_grad():
+        linear, out = methods.latent_nerf_latents(*args, **kw)
+        gained, _ = methods.latent_nerf_latents(*args, **kw, opacity_gain=2.0)
+    want = methods.gain_opacity(
+        linear.permute(0, 2, 3, 1), out.opacity, trainer.background, 2.0
+    ).permute(0, 3, 1, 2)
+    assert torch.allclose(gained, want, atol=1e-6)
+    assert 0.0 < float(out.opacity.max())  # the blob is there: the gain changed something
+    assert not torch.allclose(gained, linear, atol=1e-3)

@@ -42,6 +42,11 @@ def add_parsers(commands) -> None:
     gen.add_argument(
         "--lr-decay", type=float, help="learning-rate factor over the run, exponential (0, 1]"
     )
+    gen.add_argument(
+        "--latent-opacity-gain",
+        type=float,
+        help="Latent-NeRF: exponent k of the VAE-calibrated blend 1 - (1 - A)^k (1: linear)",
+    )
     gen.add_argument("--batch", type=int, help="cameras per step")
     gen.add_argument("--resolution", type=int, help="DreamFusion render side")
     gen.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -129,6 +134,7 @@ def _generate(args) -> int:
             ("t_schedule", "t_schedule"),
             ("guidance", "guidance_scale"),
             ("lr_decay", "lr_decay"),
+            ("latent_opacity_gain", "latent_opacity_gain"),
             ("batch", "batch"),
             ("resolution", "resolution"),
         ):

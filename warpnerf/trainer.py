@@ -35,14 +35,22 @@ from warpnerf.renderer import RenderConfig
 
 #: Steps per method when not given. Measured on the cube, pineapple and frog with the embedded
 #: prior (docs/generation.md): Latent-NeRF's mean IoU peaks at 200-400 steps and then falls as
-#: density haze grows; DreamFusion's still rises at 600.
-DEFAULT_STEPS = {"dreamfusion": 800, "latent-nerf": 400}
+#: density haze grows; DreamFusion's still rises at 600. DreamFusion's banana, measured along one
+#: run, went 0.685 at 800 steps, 0.717 at 1200 and 0.709 at 1600: 1200.
+DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 400}
 #: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
 #: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
 BACKENDS = ("ngp", "nerfacto", "tensorf")
 #: The default representation: TensoRF 4/12 beat the hash grid on the ten catalogue prompts with
 #: both methods at a fraction of the step time (docs/results.md).
 DEFAULT_BACKEND = "tensorf"
+#: Each method's TensoRF options where they differ from ``TensoRFConfig``'s (used when a config
+#: names no ``tensorf``). DreamFusion's blob falls at 0.4 of its slope beyond the radius: the
+#: cone's base at |x| = 1 then costs -4 on the pre-activation, not -10, and the cone reached
+#: IoU 0.848 / 0.892 (seeds 0 / 1) against 0.775 / 0.767, the other primitives within 0.01.
+#: Latent-NeRF keeps the linear blob: without its steep outer part the latent head grows past
+#: the cube (0.723 against 0.881) and the cylinder (docs/results.md, section 6).
+METHOD_TENSORF = {"dreamfusion": {"blob_outer_slope": 0.4}, "latent-nerf": {}}
 
 
 @dataclass(frozen=True)
@@ -110,9 +118,10 @@ class GenerateConfig:
     """Weight of the TensoRF planes' total variation (tensorf)."""
     lambda_l1: float = 0.0
     """Weight of the L1 norm of TensoRF's density factors (tensorf)."""
-    latent_opacity_gain: float = 1.0
+    latent_opacity_gain: float = 2.0
     """Latent-NeRF: the exponent k of the VAE-calibrated blend ``methods.gain_opacity`` (1: the
-    linear blend)."""
+    linear blend). 2 fits the embedded VAE (``methods.measure_opacity_gain``: 2.1); measure it
+    for another prior."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
@@ -155,12 +164,17 @@ class GenerateConfig:
         head = "albedo" if self.method == "dreamfusion" else "latent"
         if self.field.head != head:
             object.__setattr__(self, "field", replace(self.field, head=head))
+        if self.backend == "tensorf" and self.tensorf is None:
+            from warpnerf.tensorf import TensoRFConfig
+
+            object.__setattr__(self, "tensorf", TensoRFConfig(**METHOD_TENSORF[self.method]))
         resolve_backend(self, head)
 
     @classmethod
     def from_dict(cls, data: dict) -> GenerateConfig:
         data = dict(data)
         data.setdefault("backend", "ngp")  # run folders from before backends were hash-grid runs
+        data.setdefault("latent_opacity_gain", 1.0)  # ... and from before the calibrated blend
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
