@@ -55,6 +55,28 @@ def test_old_run_folders_read_as_hash_grid_runs():
     assert GenerateConfig(prompt="a red cube").backend == "tensorf"  # the default
 
 
+def test_old_run_folders_keep_the_linear_blend_and_blob():
+    """config.json files from before session 5 hold no latent_opacity_gain and no
+    blob_outer_slope: their runs blended linearly under the linear blob, and they reload so."""
+    data = GenerateConfig(prompt="a red cube", method="latent-nerf").to_dict()
+    data.pop("latent_opacity_gain")
+    data["tensorf"].pop("blob_outer_slope")
+    old = GenerateConfig.from_dict(data)
+    assert old.latent_opacity_gain == 1.0 and old.tensorf.blob_outer_slope == 1.0
+    data = GenerateConfig(prompt="a red cube").to_dict()
+    data["tensorf"].pop("blob_outer_slope")
+    assert GenerateConfig.from_dict(data).tensorf.blob_outer_slope == 1.0
+
+
+def test_each_method_gets_its_own_tensorf_blob_and_gain():
+    df = GenerateConfig(prompt="a red cube")
+    ln = GenerateConfig(prompt="a red cube", method="latent-nerf")
+    assert df.tensorf.blob_outer_slope == 0.4 and ln.tensorf.blob_outer_slope == 1.0
+    assert ln.latent_opacity_gain == 2.0
+    mine = TensoRFConfig(blob_outer_slope=0.7)  # a config that names its tensorf keeps it
+    assert GenerateConfig(prompt="a red cube", tensorf=mine).tensorf.blob_outer_slope == 0.7
+
+
 def test_backend_config_errors():
     with pytest.raises(ValueError, match="backend must be one of"):
         GenerateConfig(prompt="a red cube", backend="mipnerf")

@@ -201,6 +201,7 @@ def _cli(argv, capsys) -> tuple[int, str]:
         (["generate", "a red cube", "--method", "nerf"], "invalid choice: 'nerf'"),
         (["generate", "a red cube", "--t-schedule", "cosine"], "unknown t schedule"),
         (["generate", "a red cube", "--lr-decay", "2"], "lr_decay must be"),
+        (["generate", "a red cube", "--latent-opacity-gain", "0.5"], "latent_opacity_gain must be"),
     ],
 )
 def test_generate_bad_input_is_one_line_exit_2(argv, message, capsys, tmp_path):
