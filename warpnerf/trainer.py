@@ -33,11 +33,12 @@ from warpnerf.field import FieldConfig, NeRFField
 from warpnerf.occupancy_grid import OccupancyGrid
 from warpnerf.renderer import RenderConfig
 
-#: Steps per method when not given. Measured on the cube, pineapple and frog with the embedded
-#: prior (docs/generation.md): Latent-NeRF's mean IoU peaks at 200-400 steps and then falls as
-#: density haze grows; DreamFusion's still rises at 600. DreamFusion's banana, measured along one
+#: Steps per method when not given. Latent-NeRF's objects keep growing over a run (docs/results.md,
+#: section 6): the cube and cylinder peak at 150-250 steps, the cone and castle need 800. Over the
+#: ten prompts 800 steps gave mean IoU 0.803 with every prompt >= 0.7, against 0.788 at 400 (castle
+#: 0.651), at the price of the cube (0.776 against 0.881). DreamFusion's banana, measured along one
 #: run, went 0.685 at 800 steps, 0.717 at 1200 and 0.709 at 1600: 1200.
-DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 400}
+DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 800}
 #: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
 #: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
 BACKENDS = ("ngp", "nerfacto", "tensorf")
