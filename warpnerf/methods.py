@@ -136,11 +136,8 @@ def latent_nerf_latents(
         background=per_ray_background(background, n),
         config=render,
     )
-    image = out.image
-    if opacity_gain != 1.0:
-        bg = background.reshape(-1, background.shape[-1]).expand(side * side, -1)
-        bg = bg.reshape(1, side, side, -1)
-        image = gain_opacity(image, out.opacity, bg, opacity_gain)
+    bg = background.reshape(-1, background.shape[-1]).expand(side * side, -1)
+    image = gain_opacity(out.image, out.opacity, bg.reshape(1, side, side, -1), opacity_gain)
     return image.permute(0, 3, 1, 2), out
 
 
@@ -165,6 +162,8 @@ def gain_opacity(
         gain: the exponent k >= 1.
     """
     _checks.check_float("gain", gain, low=1.0)
+    if gain == 1.0:
+        return image
     a = opacity.clamp(0.0, 1.0)[..., None]
     clear = 1.0 - a
     premultiplied = image - clear * background

@@ -193,26 +193,26 @@ def resolve_backend(cfg, head: str) -> None:
     backends must not carry them."""
     if cfg.backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {cfg.backend!r}")
-    if cfg.backend == "tensorf":
-        from warpnerf.tensorf import TensoRFConfig
+    from warpnerf.proposal import ProposalConfig
+    from warpnerf.tensorf import TensoRFConfig
 
-        tcfg = cfg.tensorf if cfg.tensorf is not None else TensoRFConfig()
-        if not isinstance(tcfg, TensoRFConfig):
-            raise TypeError(f"tensorf must be a TensoRFConfig, got {type(tcfg).__name__}")
-        if tcfg.head != head or tcfg.latent_channels != cfg.field.latent_channels:
-            tcfg = replace(tcfg, head=head, latent_channels=cfg.field.latent_channels)
-        object.__setattr__(cfg, "tensorf", tcfg)
-    elif cfg.tensorf is not None:
-        raise ValueError(f"tensorf options need backend 'tensorf', got {cfg.backend!r}")
-    if cfg.backend == "nerfacto":
-        from warpnerf.proposal import ProposalConfig
-
-        pcfg = cfg.proposal if cfg.proposal is not None else ProposalConfig()
-        if not isinstance(pcfg, ProposalConfig):
-            raise TypeError(f"proposal must be a ProposalConfig, got {type(pcfg).__name__}")
-        object.__setattr__(cfg, "proposal", pcfg)
-    elif cfg.proposal is not None:
-        raise ValueError(f"proposal options need backend 'nerfacto', got {cfg.backend!r}")
+    for name, backend, kind in (
+        ("tensorf", "tensorf", TensoRFConfig),
+        ("proposal", "nerfacto", ProposalConfig),
+    ):
+        sub = getattr(cfg, name)
+        if cfg.backend != backend:
+            if sub is not None:
+                raise ValueError(f"{name} options need backend {backend!r}, got {cfg.backend!r}")
+            continue
+        sub = kind() if sub is None else sub
+        if not isinstance(sub, kind):
+            raise TypeError(f"{name} must be a {kind.__name__}, got {type(sub).__name__}")
+        if name == "tensorf" and (
+            sub.head != head or sub.latent_channels != cfg.field.latent_channels
+        ):
+            sub = replace(sub, head=head, latent_channels=cfg.field.latent_channels)
+        object.__setattr__(cfg, name, sub)
 
 
 def sub_configs_from_dict(data: dict) -> dict:

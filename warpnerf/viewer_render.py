@@ -201,8 +201,7 @@ def render_view(trainer, pose: ViewPose, mode: str) -> np.ndarray:
     elif mode == "decoded":
         bg = _white_latent(trainer.prior, h, w)
         out = render_rays(field, grid, origins, dirs, background=bg, config=cfg)
-        gain = trainer.config.latent_opacity_gain
-        color = gain_opacity(out.color, out.opacity, bg, gain) if gain != 1.0 else out.color
+        color = gain_opacity(out.color, out.opacity, bg, trainer.config.latent_opacity_gain)
         latents = color.reshape(1, h, w, -1).permute(0, 3, 1, 2)
         return trainer.prior.decode_latents(latents)[0].float().clamp(0, 1).numpy()
     else:
