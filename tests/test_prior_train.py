@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from warpnerf.catalogue import VIEW_WORDS, load_catalogue
 from warpnerf.prior import models as M
-from warpnerf.prior.train import Ema, lr_at, train_prior
+from warpnerf.prior.train import Ema, lr_at, train_prior, v_loss_weights
 
 WEIGHTS = {
     "vae": "vae/diffusion_pytorch_model.safetensors",
@@ -144,6 +144,16 @@ def test_lr_schedule_and_ema():
     other.load_state_dict(state)
     other.copy_to_params()
     torch.testing.assert_close(other.params[0].detach(), torch.full((3,), 9.0 / 11.0))
+
+
+def test_v_loss_weights_cap_only_the_low_noise_steps():
+    abar = M.build_scheduler().alphas_cumprod.float()
+    w = v_loss_weights(abar, 5.0)
+    snr = abar / (1 - abar)
+    assert torch.all(w[snr <= 5.0] == 1.0)  # mid and high noise: plain v-loss
+    torch.testing.assert_close(w[snr > 5.0], 5.0 / snr[snr > 5.0])
+    assert w[0] < 0.02 and bool((w[1:] >= w[:-1]).all())  # t = 0 (SNR ~ 1175) weighs ~1/235
+    assert torch.equal(v_loss_weights(abar, None), torch.ones_like(abar))
 
 
 def test_tokenizer_is_word_level_with_unknown_token():

@@ -9,7 +9,8 @@ last checkpoint and ends at the same weights as an uninterrupted run):
    + ``vae_kl_weight`` * KL, AdamW with warmup + cosine.
 3. encode: posterior means of all train images, once; the latent ``scaling_factor`` =
    1 / std of those means goes into the VAE config; cached scaled latents (fp16).
-4. unet: UNet + text encoder jointly, v-prediction MSE, the prompt replaced by "" for
+4. unet: UNet + text encoder jointly, v-prediction MSE (low-noise steps capped by Min-SNR,
+   ``unet_snr_gamma``), the prompt replaced by "" for
    ``p_uncond`` of the samples, AdamW warmup + cosine, gradient clipping, EMA of the UNet and
    text-encoder weights (the EMA pair is what ships: an EMA UNet beside a raw text encoder
    would see embeddings it was never trained on). bf16 autocast (AMX) and diffusers' classic
@@ -71,6 +72,12 @@ class TrainConfig:
     unet_steps: int | None = None  #: None: planned from what is left of the budget
     unet_batch: int = 64
     unet_lr: float = 5e-4
+    #: Min-SNR cap (Hang et al. 2023) on the v-loss: weight ``min(1, gamma / SNR(t))``, so the
+    #: low-noise steps, whose v-loss is the noise of fp16 latent detail (measured on the first
+    #: shipped UNet: v-loss 0.31 at t = 10 from an x0 error of 0.0007), stop outweighing the
+    #: mid-noise steps where shape and view are decided; mid and high t keep plain v-loss.
+    #: None: plain v-prediction MSE (the first shipped prior).
+    unet_snr_gamma: float | None = 5.0
     warmup: int = 500
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -161,6 +168,15 @@ def lr_at(step: int, total: int, peak: float, warmup: int) -> float:
         return peak * (step + 1) / warmup
     progress = (step - warmup) / max(1, total - warmup)
     return peak * (0.1 + 0.45 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+
+def v_loss_weights(abar: torch.Tensor, gamma: float | None) -> torch.Tensor:
+    """Per-sample weights of the v-prediction MSE at noise levels ``abar`` = alpha-bar(t):
+    ``min(1, gamma / SNR)`` with SNR = abar / (1 - abar) (ones when ``gamma`` is None)."""
+    if gamma is None:
+        return torch.ones_like(abar)
+    snr = abar / (1.0 - abar)
+    return (gamma / snr).clamp(max=1.0)
 
 
 class Ema:
@@ -355,7 +371,8 @@ def _unet_stage(run: _Run, latents: torch.Tensor, labels: torch.Tensor, table: t
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 context = text(table).last_hidden_state[label]
                 pred = model(x_t, t, encoder_hidden_states=context).sample.float()
-            loss = (pred - v).square().mean()
+            weight = v_loss_weights(abar[t], cfg.unet_snr_gamma).view(-1, 1, 1, 1)
+            loss = (weight * (pred - v).square()).mean()
             lr = lr_at(step, total, cfg.unet_lr, min(cfg.warmup, total))
             _set_lr(optim, lr)
             optim.zero_grad(set_to_none=True)
