@@ -24,6 +24,7 @@ from warpnerf.trainer import GenerateConfig
 @pytest.mark.parametrize(
     ("name", "count", "labels"),
     [
+        ("defaults", 2 * 10, {"method", "scene", "seed"}),
         ("methods", 5 * 10 * 3, {"method", "backend", "scene", "seed"}),
         ("schedules", 5 * 2 * 5, {"schedule", "scene", "seed"}),
         ("capacity", (12 + 4) * 4, {"backend", "knob", "value", "scene", "seed"}),
@@ -38,6 +39,17 @@ def test_default_plans_cover_the_issue_grid(name, count, labels):
         config = GenerateConfig.from_dict(json.loads(json.dumps(spec.config)))
         assert config.to_dict() == spec.config  # a task rebuilds exactly this run
         assert config.seed == spec.labels["seed"]
+
+
+def test_defaults_runs_are_what_generate_runs_without_options():
+    from warpnerf.catalogue import load_catalogue
+
+    specs = plan_runs("defaults")
+    assert [s.labels["scene"] for s in specs[::2]] == list(load_catalogue().ids)  # all ten
+    for spec in specs:
+        prompt = load_catalogue().scene(spec.labels["scene"]).prompt
+        plain = GenerateConfig(prompt=prompt, method=spec.labels["method"])  # `generate PROMPT`
+        assert spec.config == plain.to_dict()
 
 
 def test_plans_set_what_their_labels_say():

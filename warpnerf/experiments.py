@@ -1,7 +1,11 @@
 """The thesis's questions as experiments: every run an independent task, on Ray or in process.
 
-Three experiments (``EXPERIMENTS``), each a grid of generation runs (``RunSpec``) scored by the
+Four experiments (``EXPERIMENTS``), each a grid of generation runs (``RunSpec``) scored by the
 benchmark protocol against the ground-truth catalogue:
+
+- ``defaults`` (the README's generation table): both methods exactly as ``warpnerf generate``
+  runs them with no options (default backend, steps and settings) on all ten catalogue
+  prompts; the one command that re-measures the table after the prior or a default changes.
 
 - ``methods`` (the thesis's Fig. 4.2 as a table): DreamFusion x {nerfacto, ngp, tensorf} and
   Latent-NeRF x {nerfacto, ngp} on the five seed prompts and the five primitives.
@@ -104,6 +108,19 @@ def _spec(key: str, labels: dict, config, eval_every=None) -> RunSpec:
 # part way (and reported with --report-only) covers every cell evenly.
 
 
+def defaults_runs(plan: Plan) -> list[RunSpec]:
+    from warpnerf.trainer import DEFAULT_BACKEND
+
+    specs = []
+    for seed in range(plan.seeds):
+        for scene in plan.scenes:
+            for method in ("dreamfusion", "latent-nerf"):
+                cfg = _config(scene, method, seed, plan.steps, DEFAULT_BACKEND)
+                labels = {"method": method, "scene": scene, "seed": seed}
+                specs.append(_spec(f"{method}-{scene}-s{seed}", labels, cfg, plan.eval_every))
+    return specs
+
+
 def methods_runs(plan: Plan) -> list[RunSpec]:
     specs = []
     for seed in range(plan.seeds):
@@ -178,6 +195,7 @@ def capacity_runs(plan: Plan, method: str = "latent-nerf") -> list[RunSpec]:
 
 #: name -> (build the specs, default plan, the labels that group runs in tables and charts)
 EXPERIMENTS: dict[str, tuple[Callable[[Plan], list[RunSpec]], Plan, tuple[str, ...]]] = {
+    "defaults": (defaults_runs, Plan(1, None, PRIMITIVES + SEED_SCENES, None), ("method",)),
     "methods": (methods_runs, Plan(3, None, SEED_SCENES + PRIMITIVES, None), ("method", "backend")),
     "schedules": (schedules_runs, Plan(5, None, ("banana", "bluejay"), 100), ("schedule",)),
     "capacity": (
