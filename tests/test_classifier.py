@@ -133,3 +133,60 @@ def test_view_posterior_sums_pose_bins():
     az[0, 12], az[0, 0] = -30.0, 30.0  # azimuth [-180, -165): back
     el[0, 8], el[0, 0] = -30.0, 30.0
     torch.testing.assert_close(model.view_probabilities(az, el), torch.tensor([[0, 0, 1.0, 0]]))
+
+
+def test_gate_command_writes_json_and_reuses_its_classifier(tiny, tmp_path):
+    import json
+
+    from warpnerf.cli import main
+
+    _, clf = tiny
+    out = tmp_path / "gate.json"
+    args = ["prior", "gate", "--out", str(out), "--classifier", str(clf), "--n", "1"]
+    assert main([*args, "--steps", "2"]) == 0
+    result = json.loads(out.read_text())
+    assert len(result["cells"]) == 4 * len(load_catalogue()) and result["prior"] == "embedded"
+    assert all(c["n"] == 1 for c in result["cells"]) and result["steps"] == 2
+    assert result["classifier_metrics"]["n_train"] == 3 * len(load_catalogue())  # reused
+    before = out.read_text()
+    assert main([*args, "--steps", "2"]) == 2  # an existing --out is refused, untouched
+    assert out.read_text() == before
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--out", "g.txt"], "must be a .json"),
+        (["--out", "nowhere/g.json"], "does not exist"),
+        (["--out", "g.json", "--n", "0"], "n_per_cell"),
+        (["--out", "g.json", "--guidance", "-1"], "guidance"),
+        (["--out", "g.json", "--prior", "no-such-prior"], "no-such-prior"),
+        (["--out", "g.json", "--classifier", "nowhere/c.pt"], "does not exist"),
+    ],
+)
+def test_gate_command_bad_input_is_one_line(extra, message, tmp_path, monkeypatch, capsys):
+    from warpnerf.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["prior", "gate", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not (tmp_path / "g.json").exists()
+
+
+def test_gate_lines_name_every_failing_cell():
+    from warpnerf.prior.classifier import gate_lines
+
+    cell = {"prompt": "a castle", "scene": "castle", "n": 4, "scene_accuracy": 1.0}
+    result = {
+        "passes": False,
+        "guidance": 7.5,
+        "mean_view_accuracy": 0.6,
+        "cells": [
+            {**cell, "view": "front", "view_accuracy": 0.25, "gt_view_accuracy": 0.94},
+            {**cell, "view": "side", "view_accuracy": 1.0, "gt_view_accuracy": None},
+        ],
+    }
+    lines = gate_lines(result)
+    assert lines[0].startswith("gate fails at guidance 7.5") and "view >= 0.8 in 1/2" in lines[0]
+    assert lines[1:] == ["  a castle, front view: scene 1.00, view 0.25 (ground truth 0.94)"]

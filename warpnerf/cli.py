@@ -77,6 +77,21 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--guidance", type=float, help="CFG scale (default: the prior's)")
     sample.add_argument("--steps", type=int, default=50, help="DDIM steps")
     sample.add_argument("--prior", help="prior folder (default: the embedded prior)")
+    gate = prior_commands.add_parser(
+        "gate",
+        help="the quality gate: a classifier trained on held-out ground truth reads DDIM samples "
+        "of every prompt x view word (scene >= 0.9, view >= 0.8 in every cell)",
+    )
+    gate.add_argument("--out", required=True, help=".json to write (must not exist)")
+    gate.add_argument("--prior", help="prior folder (default: the embedded prior)")
+    gate.add_argument(
+        "--classifier",
+        help=".pt to reuse, or to save a freshly trained classifier to (10 minutes) when absent",
+    )
+    gate.add_argument("--guidance", type=float, help="CFG scale (default: the prior's)")
+    gate.add_argument("--n", type=int, default=16, help="samples per cell")
+    gate.add_argument("--seed", type=int, default=0)
+    gate.add_argument("--steps", type=int, default=50, help="DDIM steps")
     cli_runs.add_parsers(commands)
     from warpnerf import cli_experiments
 
@@ -132,6 +147,20 @@ def _run(args: argparse.Namespace) -> int:
             prior_path=args.prior,
         )
         print(f"wrote {written['npz']} and {written['png']}")
+        return 0
+    if args.command == "prior" and args.prior_command == "gate":
+        from warpnerf.prior.classifier import gate_command, gate_lines
+
+        result = gate_command(
+            args.out,
+            prior_path=args.prior,
+            classifier=args.classifier,
+            guidance=args.guidance,
+            n_per_cell=args.n,
+            seed=args.seed,
+            steps=args.steps,
+        )
+        print("\n".join([*gate_lines(result), f"wrote {args.out}"]))
         return 0
     raise UsageError(f"unknown command {args.command}")
 

@@ -18,6 +18,7 @@ the issue's gate is scene >= 0.9 and view >= 0.8 in every cell at guidance >= 5.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -227,9 +228,9 @@ def _rate(ok: torch.Tensor, mask: torch.Tensor) -> float | None:
 
 
 def train_classifier(
-    n_per_scene: int = 400,
-    n_heldout: int = 100,
-    epochs: int = 25,
+    n_per_scene: int = 1500,
+    n_heldout: int = 200,
+    epochs: int = 15,
     seed: int = CLASSIFIER_SEED,
     batch_size: int = 128,
     lr: float = 3e-3,
@@ -239,7 +240,13 @@ def train_classifier(
 ) -> SceneViewClassifier:
     """Render ``n_per_scene`` training and ``n_heldout`` held-out views per scene (seeds ``seed``
     and ``seed + 1``), ``fit_classifier`` (other arguments), save to ``out`` unless None.
-    ``.metrics`` of the result also holds ``render_seconds``."""
+    ``.metrics`` of the result also holds ``render_seconds``.
+
+    The defaults took 10 minutes on one core (2 min rendering, 8 min training) and reach 0.98
+    view accuracy on held-out ground truth (0.999 away from the word boundaries), every cell
+    >= 0.94 but the blue jay's top view (0.80, at the el = 60 boundary). The first defaults (400
+    views, 25 epochs) read the castle's front, told only by its door, right in 0.65 of
+    ground-truth renders: an instrument too weak to judge a prior by."""
     start = time.perf_counter()
     train = render_labelled(n_per_scene, seed)
     heldout = render_labelled(check_int("n_heldout", n_heldout, low=1), seed + 1)
@@ -406,3 +413,70 @@ def evaluate_samples(
         **{"guidance": float(guidance), "steps": steps, "seed": seed, "n_per_cell": n_per_cell},
         "classifier_metrics": classifier.metrics,
     }
+
+
+def gate_command(
+    out: str | Path,
+    *,
+    prior_path: str | Path | None = None,
+    classifier: str | Path | None = None,
+    guidance: float | None = None,
+    n_per_cell: int = 16,
+    seed: int = 0,
+    steps: int = 50,
+) -> dict:
+    """``warpnerf prior gate``: ``evaluate_samples`` of a prior, written to the JSON ``out``.
+
+    ``classifier``: a classifier file to reuse, or the path to save a freshly trained one to
+    (trained when the file does not exist); None trains one and keeps it nowhere. Every argument
+    is checked, and ``out`` must not exist, before any work starts.
+    """
+    from warpnerf.prior.interface import load_prior
+
+    out = Path(out)
+    if out.exists():
+        raise ValueError(f"--out {out} exists; choose another file (nothing was overwritten)")
+    if out.suffix != ".json":
+        raise ValueError(f"--out must be a .json file, got {out}")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"--out's folder {out.parent} does not exist")
+    check_int("n_per_cell", n_per_cell, low=1)
+    check_int("steps", steps, low=1)
+    if guidance is not None:
+        check_float("guidance", guidance, low=0.0)
+    prior = load_prior(prior_path)
+    model = None
+    if classifier is not None and Path(classifier).is_file():
+        model = load_classifier(classifier)
+    elif classifier is not None and not Path(classifier).parent.is_dir():
+        raise FileNotFoundError(f"--classifier's folder {Path(classifier).parent} does not exist")
+    if model is None:
+        model = train_classifier(out=classifier, progress=True)
+    start = time.perf_counter()
+    result = evaluate_samples(prior, guidance, n_per_cell, seed, classifier=model, steps=steps)
+    result["seconds"] = time.perf_counter() - start
+    result["prior"] = str(prior_path) if prior_path is not None else "embedded"
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(result, indent=1) + "\n")
+    tmp.replace(out)
+    return result
+
+
+def gate_lines(result: dict) -> list[str]:
+    """The gate's verdict and every cell below it, as lines to print."""
+    cells = result["cells"]
+    view_ok = sum(c["view_accuracy"] >= 0.8 for c in cells)
+    scene_ok = sum(c["scene_accuracy"] >= 0.9 for c in cells)
+    lines = [
+        f"gate {'passes' if result['passes'] else 'fails'} at guidance {result['guidance']:g}: "
+        f"scene >= 0.9 in {scene_ok}/{len(cells)} cells, view >= 0.8 in {view_ok}/{len(cells)} "
+        f"(mean view {result['mean_view_accuracy']:.3f})"
+    ]
+    for c in cells:
+        if c["view_accuracy"] < 0.8 or c["scene_accuracy"] < 0.9:
+            gt = c["gt_view_accuracy"]
+            lines.append(
+                f"  {c['prompt']}, {c['view']} view: scene {c['scene_accuracy']:.2f}, view "
+                f"{c['view_accuracy']:.2f} (ground truth {'-' if gt is None else f'{gt:.2f}'})"
+            )
+    return lines
