@@ -60,9 +60,12 @@ def test_old_run_folders_keep_the_linear_blend_and_blob():
     blob_outer_slope: their runs blended linearly under the linear blob, and they reload so."""
     data = GenerateConfig(prompt="a red cube", method="latent-nerf").to_dict()
     data.pop("latent_opacity_gain")
+    data.pop("latent_background")
     data["tensorf"].pop("blob_outer_slope")
     old = GenerateConfig.from_dict(data)
     assert old.latent_opacity_gain == 1.0 and old.tensorf.blob_outer_slope == 1.0
+    assert old.latent_background == "white"  # session 6's VAE background came after them
+    assert old.lambda_entropy == 10.0  # stored in every config.json: this one's own value
     data = GenerateConfig(prompt="a red cube").to_dict()
     data["tensorf"].pop("blob_outer_slope")
     assert GenerateConfig.from_dict(data).tensorf.blob_outer_slope == 1.0
@@ -72,7 +75,9 @@ def test_each_method_gets_its_own_tensorf_blob_and_gain():
     df = GenerateConfig(prompt="a red cube")
     ln = GenerateConfig(prompt="a red cube", method="latent-nerf")
     assert df.tensorf.blob_outer_slope == 0.4 and ln.tensorf.blob_outer_slope == 1.0
-    assert ln.latent_opacity_gain == 2.0
+    assert ln.latent_opacity_gain == 2.0 and ln.latent_background == "encoded"
+    assert (df.lambda_entropy, ln.lambda_entropy) == (1e-2, 10.0)  # each method's default
+    assert GenerateConfig(prompt="a red cube", lambda_entropy=0.5).lambda_entropy == 0.5
     mine = TensoRFConfig(blob_outer_slope=0.7)  # a config that names its tensorf keeps it
     assert GenerateConfig(prompt="a red cube", tensorf=mine).tensorf.blob_outer_slope == 0.7
 

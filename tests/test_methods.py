@@ -112,3 +112,45 @@ def test_latent_nerf_latents_apply_the_gain_over_the_white_latent():
     assert torch.allclose(gained, want, atol=1e-6)
     assert 0.0 < float(out.opacity.max())  # the blob is there: the gain changed something
     assert not torch.allclose(gained, linear, atol=1e-3)
+
+
+def test_encoded_background_swaps_only_what_is_empty():
+    prior = load_prior()
+    g = torch.Generator().manual_seed(0)
+    white = methods.white_latent(prior)[None]  # [1, 16, 16, C]
+    obj = torch.randn(2, 16, 16, prior.latent_channels, generator=g)
+    opacity = torch.zeros(2, 16, 16)
+    opacity[:, 4:12, 4:12] = 1.0
+    opacity[1, 2, 2] = 0.5
+    blended = methods.gain_opacity(_composite(obj, opacity, white), opacity, white, 2.0)
+    blended.requires_grad_(True)
+    out = methods.encoded_background(prior, blended, opacity, white, 2.0)
+    solid = opacity == 1.0
+    assert torch.equal(out[solid], blended[solid])  # covered pixels keep the render's latents
+    with torch.no_grad():  # empty pixels: the fp32 decode-encode of the render (no autocast)
+        again = prior.encode_image(prior.decode_latents(blended.permute(0, 3, 1, 2)))
+    again = again.permute(0, 2, 3, 1)
+    empty, out_ = opacity == 0.0, out.detach()
+    assert float((out_[empty] - again[empty]).square().mean().sqrt()) < 0.05  # bf16: ~0.006
+    assert float((again[empty] - white.expand_as(again)[empty]).abs().max()) > 0.3  # it moved
+    half = out_[1, 2, 2] - blended[1, 2, 2].detach()  # (1 - 0.5)^2 of the way to the VAE's
+    torch.testing.assert_close(half, 0.25 * (again[1, 2, 2] - white[0, 2, 2]), atol=0.02, rtol=0)
+    out.sum().backward()  # the decode-encode carries no gradient: d out / d render = 1
+    assert torch.equal(blended.grad, torch.ones_like(blended))
+
+
+def test_the_vae_puts_no_white_latent_beside_an_object():
+    """Why ``encoded_background`` exists: around a catalogue object, the encoder's latents of
+    pure white pixels lie well off the white image's latent (measured: rms 0.7-1.1 per pixel
+    for the embedded prior), a fifth of the object's own distance from white or more."""
+    from warpnerf.cameras import evaluation_cameras
+    from warpnerf.ops.sdf_scene import render_scene
+
+    prior = load_prior()
+    rgb, opacity, _ = render_scene(load_catalogue().scene("cube"), evaluation_cameras()[:4], 64)
+    with torch.no_grad():
+        z = prior.encode_image(rgb).permute(0, 2, 3, 1)
+    white = methods.white_latent(prior)[None]
+    cover = F.avg_pool2d(opacity[:, None], 4)[:, 0]
+    off = (z - white).norm(dim=-1)
+    assert float(off[cover == 0].mean()) > 0.15 * float(off[cover > 0.99].mean())

@@ -47,6 +47,17 @@ def add_parsers(commands) -> None:
         type=float,
         help="Latent-NeRF: exponent k of the VAE-calibrated blend 1 - (1 - A)^k (1: linear)",
     )
+    gen.add_argument(
+        "--latent-background",
+        choices=("white", "encoded"),
+        help="Latent-NeRF: the background latents, the VAE's own around each render (encoded, "
+        "the default) or the white image's latent (white)",
+    )
+    gen.add_argument(
+        "--lambda-entropy",
+        type=float,
+        help="weight of the opacity entropy regulariser (default: the method's, 0.01 / 10)",
+    )
     gen.add_argument("--batch", type=int, help="cameras per step")
     gen.add_argument("--resolution", type=int, help="DreamFusion render side")
     gen.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -135,6 +146,8 @@ def _generate(args) -> int:
             ("guidance", "guidance_scale"),
             ("lr_decay", "lr_decay"),
             ("latent_opacity_gain", "latent_opacity_gain"),
+            ("latent_background", "latent_background"),
+            ("lambda_entropy", "lambda_entropy"),
             ("batch", "batch"),
             ("resolution", "resolution"),
         ):

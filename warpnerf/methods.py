@@ -6,7 +6,9 @@
   flows back through the encoder into the field.
 - ``latent_nerf_latents`` (Latent-NeRF, the latent head): render the prior's latent channels
   directly at the latent resolution, over the latent of a white image (``white_latent``); no
-  VAE in the loop.
+  VAE in the loop with gradient. Its background is either that white latent or, by default,
+  the VAE's own background for the current render (``encoded_background``): one decode and
+  encode of the render per step, without gradient.
 
 Both take the same cameras and return ``(latents [B, C, h, w], render)``. The shared helpers
 pick each step's shading (albedo during a warm-up, then albedo / Lambertian / textureless with
@@ -27,6 +29,9 @@ from warpnerf.occupancy_grid import OccupancyGrid
 from warpnerf.renderer import ImageRender, RenderConfig, render_images
 
 METHODS = ("dreamfusion", "latent-nerf")
+#: Latent-NeRF's background latents (``latent_nerf_latents``): the white image's latent, or the
+#: VAE's own background around the current render (``encoded_background``).
+LATENT_BACKGROUNDS = ("white", "encoded")
 
 
 @dataclass(frozen=True)
@@ -120,11 +125,18 @@ def latent_nerf_latents(
     render: RenderConfig,
     opacity_gain: float = 1.0,
     resolution: int | None = None,
+    latent_background: str = "white",
 ) -> tuple[torch.Tensor, ImageRender]:
     """Render the latent head at ``resolution`` (default: the prior's latent size) over
     ``background`` ([C] or [h, w, C], e.g. ``white_latent``) and blend the two with the
-    VAE-calibrated opacity of ``gain_opacity``; returns latents [B, C, h, w] (channels first,
-    as the UNet takes them) and the render (whose ``opacity`` is the field's own)."""
+    VAE-calibrated opacity of ``gain_opacity``; with ``latent_background="encoded"`` the
+    background is then replaced by the VAE's own (``encoded_background``). Returns latents
+    [B, C, h, w] (channels first, as the UNet takes them) and the render (whose ``opacity`` is
+    the field's own)."""
+    if latent_background not in LATENT_BACKGROUNDS:
+        raise ValueError(
+            f"latent_background must be one of {LATENT_BACKGROUNDS}, got {latent_background!r}"
+        )
     side = prior.latent_size if resolution is None else resolution
     n = len(cameras)
     out = render_images(
@@ -137,8 +149,46 @@ def latent_nerf_latents(
         config=render,
     )
     bg = background.reshape(-1, background.shape[-1]).expand(side * side, -1)
-    image = gain_opacity(out.image, out.opacity, bg.reshape(1, side, side, -1), opacity_gain)
+    bg = bg.reshape(1, side, side, -1)
+    image = gain_opacity(out.image, out.opacity, bg, opacity_gain)
+    if latent_background == "encoded":
+        image = encoded_background(prior, image, out.opacity, bg, opacity_gain)
     return image.permute(0, 3, 1, 2), out
+
+
+def encoded_background(
+    prior, latents: torch.Tensor, opacity: torch.Tensor, background: torch.Tensor, gain: float
+) -> torch.Tensor:
+    """Swap the white background under a latent render for the VAE's own background.
+
+    A VAE encoder mixes the whole image into every latent pixel: beside an object, the latents
+    of pure white background lie off the white image's latent by an rms of 0.7-1.1 per pixel
+    for the embedded prior (about a fifth of an object's distance from white), one latent pixel
+    away and four alike. A Latent-NeRF render over ``white_latent`` is therefore off the
+    prior's data wherever it is empty, and SDS pushes every empty pixel toward what the VAE
+    would have put there. The field can follow the pushes that add density and not the ones
+    that would remove it (there is none to remove): a ratchet, under which every object grows
+    at much the same rate (docs/results.md, section 7).
+
+    The fix is to ask the VAE: decode the render, encode it again (no gradient, bfloat16
+    autocast) and take the result as the background, blended with the same ``(1 - A)^gain``
+    weights that ``gain_opacity`` gave ``background``. Empty pixels then hold what the VAE puts
+    beside this very object, and the gradient reaches the field only through the opacity, as
+    before.
+
+    Args:
+        prior: the prior whose VAE made the latents.
+        latents: [N, H, W, C] the blended render (``gain_opacity`` over ``background``).
+        opacity: [N, H, W] the field's opacity. background: the latents it was blended over
+            ([C], [H, W, C] or [1, H, W, C]). gain: the blend's exponent.
+    """
+    channels_first = latents.detach().permute(0, 3, 1, 2)
+    device_type = channels_first.device.type
+    with torch.no_grad(), torch.autocast(device_type, dtype=torch.bfloat16):
+        decoded = prior.decode_latents(channels_first)
+        again = prior.encode_image(decoded.float()).float()
+    clear = (1.0 - opacity.clamp(0.0, 1.0)[..., None]).pow(gain)
+    return latents + clear * (again.permute(0, 2, 3, 1) - background)
 
 
 def gain_opacity(

@@ -39,6 +39,13 @@ from warpnerf.renderer import RenderConfig
 #: 0.651), at the price of the cube (0.776 against 0.881). DreamFusion's banana, measured along one
 #: run, went 0.685 at 800 steps, 0.717 at 1200 and 0.709 at 1600: 1200.
 DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 800}
+#: Each method's entropy weight (``GenerateConfig.lambda_entropy`` None). SDS is a sum over the
+#: latent's elements and the regulariser a mean over rays, so only a large weight competes.
+#: Latent-NeRF over the VAE's own background (``latent_background="encoded"``) no longer grows;
+#: it ends translucent instead (its raw latent head can trade opacity for a stronger colour),
+#: and entropy 10 makes it solid: the cube 0.775 -> 0.900 (docs/results.md, section 7).
+#: DreamFusion's sigmoid colours cannot make that trade; 10 did not help its banana (0.632).
+DEFAULT_ENTROPY = {"dreamfusion": 1e-2, "latent-nerf": 10.0}
 #: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
 #: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
 BACKENDS = ("ngp", "nerfacto", "tensorf")
@@ -91,8 +98,8 @@ class GenerateConfig:
     ``lr(step) = lr * lr_decay ** (step / steps)`` (1: constant)."""
     lambda_opacity: float = 0.0
     """Weight of the opacity sparsity regulariser."""
-    lambda_entropy: float = 1e-2
-    """Weight of the opacity entropy regulariser."""
+    lambda_entropy: float | None = None
+    """Weight of the opacity entropy regulariser; None: the method's (``DEFAULT_ENTROPY``)."""
     lambda_orientation: float = 1e-2
     """Weight of the orientation regulariser (shaded steps)."""
     grid_resolution: int = 64
@@ -123,6 +130,10 @@ class GenerateConfig:
     """Latent-NeRF: the exponent k of the VAE-calibrated blend ``methods.gain_opacity`` (1: the
     linear blend). 2 fits the embedded VAE (``methods.measure_opacity_gain``: 2.1); measure it
     for another prior."""
+    latent_background: str = "encoded"
+    """Latent-NeRF's background latents, one of ``methods.LATENT_BACKGROUNDS``: ``encoded``, the
+    VAE's own background around each step's render (``methods.encoded_background``), or
+    ``white``, the white image's latent (before session 6)."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
@@ -138,6 +149,8 @@ class GenerateConfig:
             raise ValueError(f"method must be one of {methods.METHODS}, got {self.method!r}")
         if self.steps is None:
             object.__setattr__(self, "steps", DEFAULT_STEPS[self.method])
+        if self.lambda_entropy is None:
+            object.__setattr__(self, "lambda_entropy", DEFAULT_ENTROPY[self.method])
         _checks.check_int("steps", self.steps, low=1)
         _checks.check_int("seed", self.seed, low=0)
         _checks.check_float("guidance_scale", self.guidance_scale, low=0.0)
@@ -162,6 +175,11 @@ class GenerateConfig:
         for name in ("lambda_interlevel", "lambda_distortion", "lambda_tv", "lambda_l1"):
             _checks.check_float(name, getattr(self, name), low=0.0)
         _checks.check_float("latent_opacity_gain", self.latent_opacity_gain, low=1.0, high=16.0)
+        if self.latent_background not in methods.LATENT_BACKGROUNDS:
+            raise ValueError(
+                f"latent_background must be one of {methods.LATENT_BACKGROUNDS}, "
+                f"got {self.latent_background!r}"
+            )
         head = "albedo" if self.method == "dreamfusion" else "latent"
         if self.field.head != head:
             object.__setattr__(self, "field", replace(self.field, head=head))
@@ -176,6 +194,7 @@ class GenerateConfig:
         data = dict(data)
         data.setdefault("backend", "ngp")  # run folders from before backends were hash-grid runs
         data.setdefault("latent_opacity_gain", 1.0)  # ... and from before the calibrated blend
+        data.setdefault("latent_background", "white")  # ... and from before the VAE's background
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
@@ -352,6 +371,7 @@ class Trainer:
             background=self.background,
             render=cfg.render,
             opacity_gain=cfg.latent_opacity_gain,
+            latent_background=cfg.latent_background,
         )
 
     def train_step(self) -> dict:

@@ -24,7 +24,7 @@ import torch
 
 from warpnerf import _checks
 from warpnerf.cameras import Cameras, light_directions, sample_training_cameras
-from warpnerf.methods import gain_opacity
+from warpnerf.methods import encoded_background, gain_opacity
 from warpnerf.normals import forward_difference_normals
 from warpnerf.ops.compositing import composite
 from warpnerf.renderer import render_rays
@@ -201,8 +201,12 @@ def render_view(trainer, pose: ViewPose, mode: str) -> np.ndarray:
     elif mode == "decoded":
         bg = _white_latent(trainer.prior, h, w)
         out = render_rays(field, grid, origins, dirs, background=bg, config=cfg)
-        color = gain_opacity(out.color, out.opacity, bg, trainer.config.latent_opacity_gain)
-        latents = color.reshape(1, h, w, -1).permute(0, 3, 1, 2)
+        gain = trainer.config.latent_opacity_gain
+        color = gain_opacity(out.color, out.opacity, bg, gain).reshape(1, h, w, -1)
+        if trainer.config.latent_background == "encoded":
+            opacity = out.opacity.reshape(1, h, w)
+            color = encoded_background(trainer.prior, color, opacity, bg.reshape(1, h, w, -1), gain)
+        latents = color.permute(0, 3, 1, 2)
         return trainer.prior.decode_latents(latents)[0].float().clamp(0, 1).numpy()
     else:
         bg = None
