@@ -61,11 +61,11 @@ def test_old_run_folders_keep_the_linear_blend_and_blob():
     data = GenerateConfig(prompt="a red cube", method="latent-nerf").to_dict()
     data.pop("latent_opacity_gain")
     data.pop("latent_background")
+    data.pop("entropy_ramp")
     data["tensorf"].pop("blob_outer_slope")
     old = GenerateConfig.from_dict(data)
     assert old.latent_opacity_gain == 1.0 and old.tensorf.blob_outer_slope == 1.0
-    assert old.latent_background == "white"  # session 6's VAE background came after them
-    assert old.lambda_entropy == 10.0  # stored in every config.json: this one's own value
+    assert old.latent_background == "white" and old.entropy_ramp == 0.0  # session 6's options
     data = GenerateConfig(prompt="a red cube").to_dict()
     data["tensorf"].pop("blob_outer_slope")
     assert GenerateConfig.from_dict(data).tensorf.blob_outer_slope == 1.0
@@ -75,9 +75,7 @@ def test_each_method_gets_its_own_tensorf_blob_and_gain():
     df = GenerateConfig(prompt="a red cube")
     ln = GenerateConfig(prompt="a red cube", method="latent-nerf")
     assert df.tensorf.blob_outer_slope == 0.4 and ln.tensorf.blob_outer_slope == 1.0
-    assert ln.latent_opacity_gain == 2.0 and ln.latent_background == "encoded"
-    assert (df.lambda_entropy, ln.lambda_entropy) == (1e-2, 10.0)  # each method's default
-    assert GenerateConfig(prompt="a red cube", lambda_entropy=0.5).lambda_entropy == 0.5
+    assert ln.latent_opacity_gain == 2.0 and ln.latent_background == "white"
     mine = TensoRFConfig(blob_outer_slope=0.7)  # a config that names its tensorf keeps it
     assert GenerateConfig(prompt="a red cube", tensorf=mine).tensorf.blob_outer_slope == 0.7
 
@@ -210,3 +208,12 @@ def test_viewer_renders_every_mode_of_every_backend(prior, backend, method, one_
         image = viewer_render.render_view(trainer, pose, mode)
         assert image.shape[:2] == (32, 32), mode
     assert torch.equal(state, trainer.generator.get_state())  # renders draw nothing from the run
+
+
+def test_entropy_ramp_factor():
+    from warpnerf.trainer import entropy_ramp_factor
+
+    assert [entropy_ramp_factor(s, 100, 0.5) for s in (0, 25, 50, 99)] == [0.0, 0.5, 1.0, 1.0]
+    assert entropy_ramp_factor(0, 100, 0.0) == 1.0
+    with pytest.raises(ValueError, match="entropy_ramp"):
+        GenerateConfig(prompt="a red cube", entropy_ramp=1.5)

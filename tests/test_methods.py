@@ -154,3 +154,25 @@ def test_the_vae_puts_no_white_latent_beside_an_object():
     cover = F.avg_pool2d(opacity[:, None], 4)[:, 0]
     off = (z - white).norm(dim=-1)
     assert float(off[cover == 0].mean()) > 0.15 * float(off[cover > 0.99].mean())
+
+
+def test_a_latent_nerf_step_over_the_encoded_background():
+    from warpnerf import outputs
+    from warpnerf.cameras import evaluation_cameras
+    from warpnerf.trainer import GenerateConfig, Trainer
+
+    cfg = GenerateConfig(
+        prompt="a red cube",
+        method="latent-nerf",
+        steps=4,
+        latent_background="encoded",
+        lambda_entropy=100.0,
+        entropy_ramp=0.5,
+    )
+    trainer = Trainer(cfg, load_prior())
+    records = [trainer.train_step() for _ in range(2)]
+    assert all(torch.isfinite(torch.tensor(r["loss"])) for r in records)
+    views = outputs.render_views(trainer, evaluation_cameras()[:2])
+    assert views.rgb.shape == (2, 64, 64, 3) and bool(torch.isfinite(views.rgb).all())
+    with pytest.raises(ValueError, match="latent_background"):
+        GenerateConfig(prompt="a red cube", method="latent-nerf", latent_background="grey")

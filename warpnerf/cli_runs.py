@@ -50,13 +50,18 @@ def add_parsers(commands) -> None:
     gen.add_argument(
         "--latent-background",
         choices=("white", "encoded"),
-        help="Latent-NeRF: the background latents, the VAE's own around each render (encoded, "
-        "the default) or the white image's latent (white)",
+        help="Latent-NeRF: the background latents, the white image's latent (white, the default) "
+        "or the VAE's own around each render (encoded; docs/results.md section 7)",
     )
     gen.add_argument(
         "--lambda-entropy",
         type=float,
-        help="weight of the opacity entropy regulariser (default: the method's, 0.01 / 10)",
+        help="weight of the opacity entropy regulariser (default 0.01)",
+    )
+    gen.add_argument(
+        "--entropy-ramp",
+        type=float,
+        help="fraction of the run over which the entropy weight rises from 0 (default 0)",
     )
     gen.add_argument("--batch", type=int, help="cameras per step")
     gen.add_argument("--resolution", type=int, help="DreamFusion render side")
@@ -148,6 +153,7 @@ def _generate(args) -> int:
             ("latent_opacity_gain", "latent_opacity_gain"),
             ("latent_background", "latent_background"),
             ("lambda_entropy", "lambda_entropy"),
+            ("entropy_ramp", "entropy_ramp"),
             ("batch", "batch"),
             ("resolution", "resolution"),
         ):

@@ -6,9 +6,9 @@
   flows back through the encoder into the field.
 - ``latent_nerf_latents`` (Latent-NeRF, the latent head): render the prior's latent channels
   directly at the latent resolution, over the latent of a white image (``white_latent``); no
-  VAE in the loop with gradient. Its background is either that white latent or, by default,
-  the VAE's own background for the current render (``encoded_background``): one decode and
-  encode of the render per step, without gradient.
+  VAE in the loop with gradient. Its background is that white latent or, as an option, the
+  VAE's own background for the current render (``encoded_background``): one decode and encode
+  of the render per step, without gradient.
 
 Both take the same cameras and return ``(latents [B, C, h, w], render)``. The shared helpers
 pick each step's shading (albedo during a warm-up, then albedo / Lambertian / textureless with
@@ -168,7 +168,7 @@ def encoded_background(
     prior's data wherever it is empty, and SDS pushes every empty pixel toward what the VAE
     would have put there. The field can follow the pushes that add density and not the ones
     that would remove it (there is none to remove): a ratchet, under which every object grows
-    at much the same rate (docs/results.md, section 7).
+    at much the same rate (docs/results.md, section 7, measures it).
 
     The fix is to ask the VAE: decode the render, encode it again (no gradient, bfloat16
     autocast) and take the result as the background, blended with the same ``(1 - A)^gain``

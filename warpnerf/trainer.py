@@ -39,13 +39,16 @@ from warpnerf.renderer import RenderConfig
 #: 0.651), at the price of the cube (0.776 against 0.881). DreamFusion's banana, measured along one
 #: run, went 0.685 at 800 steps, 0.717 at 1200 and 0.709 at 1600: 1200.
 DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 800}
-#: Each method's entropy weight (``GenerateConfig.lambda_entropy`` None). SDS is a sum over the
-#: latent's elements and the regulariser a mean over rays, so only a large weight competes.
-#: Latent-NeRF over the VAE's own background (``latent_background="encoded"``) no longer grows;
-#: it ends translucent instead (its raw latent head can trade opacity for a stronger colour),
-#: and entropy 10 makes it solid: the cube 0.775 -> 0.900 (docs/results.md, section 7).
-#: DreamFusion's sigmoid colours cannot make that trade; 10 did not help its banana (0.632).
-DEFAULT_ENTROPY = {"dreamfusion": 1e-2, "latent-nerf": 10.0}
+
+
+def entropy_ramp_factor(step: int, steps: int, ramp: float) -> float:
+    """The entropy weight's factor at ``step`` of ``steps``: ``min(1, step / (ramp * steps))``
+    (1 throughout when ``ramp`` is 0)."""
+    if ramp <= 0.0:
+        return 1.0
+    return min(1.0, step / (ramp * steps))
+
+
 #: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
 #: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
 BACKENDS = ("ngp", "nerfacto", "tensorf")
@@ -98,8 +101,12 @@ class GenerateConfig:
     ``lr(step) = lr * lr_decay ** (step / steps)`` (1: constant)."""
     lambda_opacity: float = 0.0
     """Weight of the opacity sparsity regulariser."""
-    lambda_entropy: float | None = None
-    """Weight of the opacity entropy regulariser; None: the method's (``DEFAULT_ENTROPY``)."""
+    lambda_entropy: float = 1e-2
+    """Weight of the opacity entropy regulariser."""
+    entropy_ramp: float = 0.0
+    """Fraction of the run over which the entropy weight rises linearly from 0 to
+    ``lambda_entropy`` (stable-dreamfusion ramps over half the run); 0: full weight from the
+    first step."""
     lambda_orientation: float = 1e-2
     """Weight of the orientation regulariser (shaded steps)."""
     grid_resolution: int = 64
@@ -130,10 +137,12 @@ class GenerateConfig:
     """Latent-NeRF: the exponent k of the VAE-calibrated blend ``methods.gain_opacity`` (1: the
     linear blend). 2 fits the embedded VAE (``methods.measure_opacity_gain``: 2.1); measure it
     for another prior."""
-    latent_background: str = "encoded"
-    """Latent-NeRF's background latents, one of ``methods.LATENT_BACKGROUNDS``: ``encoded``, the
-    VAE's own background around each step's render (``methods.encoded_background``), or
-    ``white``, the white image's latent (before session 6)."""
+    latent_background: str = "white"
+    """Latent-NeRF's background latents, one of ``methods.LATENT_BACKGROUNDS``: ``white``, the
+    white image's latent, or ``encoded``, the VAE's own background around each step's render
+    (``methods.encoded_background``: no growth, but 1.45x the step, and with the entropy weight
+    it needs, 100, better cubes and cylinders and worse spheres, cones, tori and castles;
+    docs/results.md, section 7)."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
@@ -149,8 +158,7 @@ class GenerateConfig:
             raise ValueError(f"method must be one of {methods.METHODS}, got {self.method!r}")
         if self.steps is None:
             object.__setattr__(self, "steps", DEFAULT_STEPS[self.method])
-        if self.lambda_entropy is None:
-            object.__setattr__(self, "lambda_entropy", DEFAULT_ENTROPY[self.method])
+        _checks.check_float("entropy_ramp", self.entropy_ramp, low=0.0, high=1.0)
         _checks.check_int("steps", self.steps, low=1)
         _checks.check_int("seed", self.seed, low=0)
         _checks.check_float("guidance_scale", self.guidance_scale, low=0.0)
@@ -194,7 +202,6 @@ class GenerateConfig:
         data = dict(data)
         data.setdefault("backend", "ngp")  # run folders from before backends were hash-grid runs
         data.setdefault("latent_opacity_gain", 1.0)  # ... and from before the calibrated blend
-        data.setdefault("latent_background", "white")  # ... and from before the VAE's background
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
@@ -406,9 +413,10 @@ class Trainer:
         loss = loss_sds
         if cfg.lambda_opacity:
             loss = loss + cfg.lambda_opacity * (out.opacity**2 + 0.01).sqrt().mean()
-        if cfg.lambda_entropy:
+        weight = cfg.lambda_entropy * entropy_ramp_factor(step, cfg.steps, cfg.entropy_ramp)
+        if weight:
             entropy = -(opacity * opacity.log() + (1 - opacity) * (1 - opacity).log()).mean()
-            loss = loss + cfg.lambda_entropy * entropy
+            loss = loss + weight * entropy
         if cfg.lambda_orientation and out.orientation is not None:
             loss = loss + cfg.lambda_orientation * out.orientation
         if cfg.lambda_interlevel and out.interlevel is not None:
