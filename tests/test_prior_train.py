@@ -172,3 +172,17 @@ def test_tokenizer_is_word_level_with_unknown_token():
         "<eos>",
     ]
     assert ids[1, 2].item() == tok.unk_token_id != tok.pad_token_id
+
+
+def test_cli_snr_gamma_zero_is_the_plain_v_loss(dataset_dir, tmp_path, capsys):
+    from warpnerf.cli import main
+
+    out = tmp_path / "plain"
+    args = ["train-prior", "--out", str(out), "--tiny", "--dataset", str(dataset_dir)]
+    assert main([*args, "--snr-gamma", "0"]) == 0
+    record = json.loads((out / "warpnerf_prior.json").read_text())
+    assert record["config"]["unet_snr_gamma"] is None
+    assert main(["train-prior", "--out", str(tmp_path / "bad"), "--snr-gamma", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "train-prior: error: --snr-gamma must be >= 0, got -1.0"
+    assert not (tmp_path / "bad").exists()

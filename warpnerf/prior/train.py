@@ -590,12 +590,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vae-steps", type=int, help="fix the VAE steps (default: planned)")
     parser.add_argument("--unet-steps", type=int, help="fix the UNet steps (default: planned)")
     parser.add_argument("--threads", type=int, help="torch threads (default 2, both cores)")
+    parser.add_argument(
+        "--snr-gamma",
+        type=float,
+        help="Min-SNR cap of the UNet's v-loss (default 5; 0: plain v-loss, as the first "
+        "shipped prior was trained)",
+    )
     args = parser.parse_args(argv)
     keys = ("vae_steps", "unet_steps", "threads")
     steps = {k: getattr(args, k) for k in keys if getattr(args, k)}
     if args.threads is not None and args.threads < 1:
         print(f"train-prior: error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
         return 2
+    if args.snr_gamma is not None:
+        if not args.snr_gamma >= 0:
+            print(
+                f"train-prior: error: --snr-gamma must be >= 0, got {args.snr_gamma}",
+                file=sys.stderr,
+            )
+            return 2
+        steps["unet_snr_gamma"] = args.snr_gamma or None
     try:
         record = train_prior(
             args.out,
