@@ -98,6 +98,8 @@ def test_evaluate_samples_counts_per_cell():
     kwargs = {"n_per_cell": 3, "steps": 4, "prompts": ["a frog"], "views": ("front",)}
     good = evaluate_samples(oracle, classifier=_Always("frog", "front"), **kwargs)
     assert good["passes"] and good["guidance"] == 1.0
+    ratio = good["cells"][0].pop("area_ratio")  # the oracle's frog against the true frog's
+    assert 0.7 < ratio < 1.3
     assert good["cells"] == [
         {
             "prompt": "a frog",
@@ -190,3 +192,22 @@ def test_gate_lines_name_every_failing_cell():
     lines = gate_lines(result)
     assert lines[0].startswith("gate fails at guidance 7.5") and "view >= 0.8 in 1/2" in lines[0]
     assert lines[1:] == ["  a castle, front view: scene 1.00, view 0.25 (ground truth 0.94)"]
+    result["cells"][0]["area_ratio"], result["cells"][1]["area_ratio"] = 1.05, 1.28
+    assert gate_lines(result)[2:] == [
+        "object area of the samples / ground truth: median 1.17, 1.05-1.28; beyond 15% in 1/2"
+        " cells\n  a castle, side view: 1.28x"
+    ]
+
+
+def test_object_area_of_ground_truth():
+    from warpnerf.prior.classifier import ground_truth_area, object_area
+
+    image = torch.ones(2, 8, 8, 3)
+    image[0, :4] = torch.tensor([0.2, 0.3, 0.9])  # half of one image is blue
+    image[1, 0, 0] = 0.9  # a faint pixel is background
+    assert object_area(image) == 0.25
+    sphere = load_catalogue().scene("sphere")
+    front = ground_truth_area(sphere, "front")
+    assert front == ground_truth_area(sphere, "front")  # seeded
+    assert 0.2 < front < 0.4  # a radius-0.55 sphere at distance 2.0-2.6, fovy 40-50
+    assert ground_truth_area(sphere, "top") == pytest.approx(front, rel=0.1)  # round from above

@@ -13,7 +13,10 @@ measures it on held-out renders drawn with another seed. View words are ambiguou
   (``MERGED_VIEWS``). ``view_groups`` holds these rules; every view accuracy applies them.
 
 ``evaluate_samples(prior, ...)`` classifies DDIM + CFG samples of every (prompt, view word) cell;
-the issue's gate is scene >= 0.9 and view >= 0.8 in every cell at guidance >= 5.
+the issue's gate is scene >= 0.9 and view >= 0.8 in every cell at guidance >= 5. Each cell also
+reports ``area_ratio``, the samples' object area over that of ground-truth renders with the same
+view word (``object_area``): not part of the gate, but what score distillation inherits (the
+first shipped prior drew its cubes 1.28x and its cylinders 1.22x too large).
 """
 
 from __future__ import annotations
@@ -222,6 +225,34 @@ def evaluate_renders(model: SceneViewClassifier, data: LabelledRenders, margin: 
     }
 
 
+#: A pixel is object when some channel is this far from the white background.
+AREA_THRESHOLD = 0.15
+
+
+def object_area(rgb: torch.Tensor) -> float:
+    """Mean fraction of pixels of ``rgb`` [N, H, W, 3] (in [0, 1]) that are not background
+    white (some channel below ``1 - AREA_THRESHOLD``)."""
+    return float(((1.0 - rgb.float()).abs().amax(-1) > AREA_THRESHOLD).float().mean())
+
+
+def ground_truth_area(scene, view: str, n: int = 32, seed: int = CLASSIFIER_SEED + 2) -> float:
+    """``object_area`` of ``n`` renders of ``scene`` from training cameras whose view word is
+    ``view`` (drawn from the benchmark's box with ``seed``, kept in order until ``n``)."""
+    from warpnerf.cameras import Cameras, sample_training_cameras
+    from warpnerf.ops.sdf_scene import render_scene
+
+    generator = torch.Generator().manual_seed(seed)
+    parts: list[Cameras] = []
+    while sum(len(c) for c in parts) < n:
+        cams = sample_training_cameras(256, generator, resolution=RESOLUTION)
+        index = torch.tensor([i for i, w in enumerate(cams.view_words()) if w == view])
+        if len(index):
+            parts.append(cams[index])
+    fields = ("azimuth", "elevation", "distance", "fovy")
+    chosen = Cameras(*(torch.cat([getattr(c, f) for c in parts])[:n] for f in fields))
+    return object_area(render_scene(scene, chosen, RESOLUTION)[0])
+
+
 def _rate(ok: torch.Tensor, mask: torch.Tensor) -> float | None:
     """Fraction of ``ok`` where ``mask``; None where the mask is empty."""
     return float(ok[mask].float().mean()) if bool(mask.any()) else None
@@ -356,7 +387,8 @@ def evaluate_samples(
 
     Returns:
         {"cells": [{prompt, scene, view, n, scene_accuracy, view_accuracy, gt_view_accuracy (the
-        classifier on held-out ground truth of the cell: a perfect prior's score)}], min_ / mean_
+        classifier on held-out ground truth of the cell: a perfect prior's score), area_ratio
+        (module docstring)}], min_ / mean_
         scene_accuracy / view_accuracy, "passes" (every cell scene >= 0.9, view >= 0.8),
         "passes_relative" (view >= min(0.8, 0.9 gt_view_accuracy)), the arguments, and
         "classifier_metrics"}.
@@ -386,6 +418,7 @@ def evaluate_samples(
         by_word = classifier.metrics.get("per_scene", {}).get(scene.id, {}).get("view_by_word", {})
         for j, view in enumerate(views):
             sl = slice(j * n_per_cell, (j + 1) * n_per_cell)
+            truth = ground_truth_area(scene, view)
             cells.append(
                 {
                     "prompt": prompt,
@@ -395,6 +428,7 @@ def evaluate_samples(
                     "scene_accuracy": float(scene_ok[sl].float().mean()),
                     "view_accuracy": float(view_ok[sl].float().mean()),
                     "gt_view_accuracy": by_word.get(view),
+                    "area_ratio": object_area(images[sl]) / truth if truth > 0 else None,
                 }
             )
     scene_acc, view_acc, ceiling = (
@@ -463,7 +497,8 @@ def gate_command(
 
 
 def gate_lines(result: dict) -> list[str]:
-    """The gate's verdict and every cell below it, as lines to print."""
+    """The gate's verdict, every cell below it, and the cells whose samples' object area is more
+    than 15% off the ground truth's, as lines to print."""
     cells = result["cells"]
     view_ok = sum(c["view_accuracy"] >= 0.8 for c in cells)
     scene_ok = sum(c["scene_accuracy"] >= 0.9 for c in cells)
@@ -479,4 +514,14 @@ def gate_lines(result: dict) -> list[str]:
                 f"  {c['prompt']}, {c['view']} view: scene {c['scene_accuracy']:.2f}, view "
                 f"{c['view_accuracy']:.2f} (ground truth {'-' if gt is None else f'{gt:.2f}'})"
             )
+    ratios = [c["area_ratio"] for c in cells if c.get("area_ratio") is not None]
+    if ratios:
+        off = [
+            c for c in cells if c.get("area_ratio") is not None and abs(c["area_ratio"] - 1) > 0.15
+        ]
+        lines.append(
+            f"object area of the samples / ground truth: median {float(np.median(ratios)):.2f}, "
+            f"{min(ratios):.2f}-{max(ratios):.2f}; beyond 15% in {len(off)}/{len(ratios)} cells"
+            + "".join(f"\n  {c['prompt']}, {c['view']} view: {c['area_ratio']:.2f}x" for c in off)
+        )
     return lines
