@@ -202,6 +202,10 @@ def _cli(argv, capsys) -> tuple[int, str]:
         (["generate", "a red cube", "--t-schedule", "cosine"], "unknown t schedule"),
         (["generate", "a red cube", "--lr-decay", "2"], "lr_decay must be"),
         (["generate", "a red cube", "--latent-opacity-gain", "0.5"], "latent_opacity_gain must be"),
+        (["generate", "a red cube", "--lr", "0"], "lr must be"),
+        (["generate", "a red cube", "--lambda-entropy", "-1"], "lambda_entropy must be"),
+        (["generate", "a red cube", "--entropy-ramp", "2"], "entropy_ramp must be"),
+        (["generate", "a red cube", "--latent-background", "grey"], "invalid choice: 'grey'"),
     ],
 )
 def test_generate_bad_input_is_one_line_exit_2(argv, message, capsys, tmp_path):

@@ -40,6 +40,9 @@ def add_parsers(commands) -> None:
     gen.add_argument("--t-schedule", help="max-t schedule: constant, constant:V, linear:END, ...")
     gen.add_argument("--guidance", type=float, help="classifier-free guidance scale of SDS")
     gen.add_argument(
+        "--lr", type=float, help="Adam learning rate of the hash table or TensoRF factors (0.01)"
+    )
+    gen.add_argument(
         "--lr-decay", type=float, help="learning-rate factor over the run, exponential (0, 1]"
     )
     gen.add_argument(
@@ -149,6 +152,7 @@ def _generate(args) -> int:
             ("steps", "steps"),
             ("t_schedule", "t_schedule"),
             ("guidance", "guidance_scale"),
+            ("lr", "lr"),
             ("lr_decay", "lr_decay"),
             ("latent_opacity_gain", "latent_opacity_gain"),
             ("latent_background", "latent_background"),
