@@ -163,12 +163,12 @@ def encoded_background(
 
     A VAE encoder mixes the whole image into every latent pixel: beside an object, the latents
     of pure white background lie off the white image's latent by an rms of 0.7-1.1 per pixel
-    for the embedded prior (about a fifth of an object's distance from white), one latent pixel
-    away and four alike. A Latent-NeRF render over ``white_latent`` is therefore off the
-    prior's data wherever it is empty, and SDS pushes every empty pixel toward what the VAE
-    would have put there. The field can follow the pushes that add density and not the ones
-    that would remove it (there is none to remove): a ratchet, under which every object grows
-    at much the same rate (docs/results.md, section 7, measures it).
+    for the embedded prior (about a fifth of an object's distance from white): 0.87-1.25 one
+    latent pixel away, still 0.48-0.96 four away. A Latent-NeRF render over ``white_latent`` is
+    therefore off the prior's data wherever it is empty, and SDS pushes every empty pixel
+    toward what the VAE would have put there. The field can follow the pushes that add density
+    and not the ones that would remove it (there is none to remove): a ratchet, under which
+    every object grows at much the same rate (docs/results.md, section 7, measures it).
 
     The fix is to ask the VAE: decode the render, encode it again (no gradient, bfloat16
     autocast) and take the result as the background, blended with the same ``(1 - A)^gain``
