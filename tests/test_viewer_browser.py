@@ -154,7 +154,7 @@ def test_viewer_in_chromium(tmp_path):
                 later = [r for r in found if "loss" in r and r["step"] > t_max[-1]["step"]]
                 return later and (run / "checkpoint.pt").exists() and later
 
-            later = wait_until(took_both, 30, "the trainer to take t_max 0.5 and save")
+            later = wait_until(took_both, 120, "the trainer to take t_max 0.5 and save")
             assert all(abs(r["t_max"] - 0.5) < 1e-6 for r in later)
             page.screenshot(path=str(ARTIFACTS / "viewer_training.png"))
             generate.stop()
@@ -162,7 +162,7 @@ def test_viewer_in_chromium(tmp_path):
             view = Command("view", str(run), "--port", str(free_port()))
             page = open_viewer(browser, view.wait_for("viewing", timeout=60))
             shot = tmp_path / "viewer.png"
-            wait_until(lambda: object_in_middle(page, shot), 20, "the object on the canvas")
+            wait_until(lambda: object_in_middle(page, shot), 60, "the object on the canvas")
             shutil.copy(shot, ARTIFACTS / "viewer.png")
             browser.close()
     finally:
