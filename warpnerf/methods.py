@@ -133,10 +133,7 @@ def latent_nerf_latents(
     background is then replaced by the VAE's own (``encoded_background``). Returns latents
     [B, C, h, w] (channels first, as the UNet takes them) and the render (whose ``opacity`` is
     the field's own)."""
-    if latent_background not in LATENT_BACKGROUNDS:
-        raise ValueError(
-            f"latent_background must be one of {LATENT_BACKGROUNDS}, got {latent_background!r}"
-        )
+    check_latent_background(latent_background)
     side = prior.latent_size if resolution is None else resolution
     n = len(cameras)
     out = render_images(
@@ -154,6 +151,13 @@ def latent_nerf_latents(
     if latent_background == "encoded":
         image = encoded_background(prior, image, out.opacity, bg, opacity_gain)
     return image.permute(0, 3, 1, 2), out
+
+
+def check_latent_background(value) -> str:
+    """``value`` if it is one of ``LATENT_BACKGROUNDS``, else ValueError naming them."""
+    if value not in LATENT_BACKGROUNDS:
+        raise ValueError(f"latent_background must be one of {LATENT_BACKGROUNDS}, got {value!r}")
+    return value
 
 
 def encoded_background(

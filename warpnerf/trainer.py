@@ -40,15 +40,6 @@ from warpnerf.renderer import RenderConfig
 #: run, went 0.685 at 800 steps, 0.717 at 1200 and 0.709 at 1600: 1200.
 DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 800}
 
-
-def entropy_ramp_factor(step: int, steps: int, ramp: float) -> float:
-    """The entropy weight's factor at ``step`` of ``steps``: ``min(1, step / (ramp * steps))``
-    (1 throughout when ``ramp`` is 0)."""
-    if ramp <= 0.0:
-        return 1.0
-    return min(1.0, step / (ramp * steps))
-
-
 #: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
 #: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
 BACKENDS = ("ngp", "nerfacto", "tensorf")
@@ -183,11 +174,7 @@ class GenerateConfig:
         for name in ("lambda_interlevel", "lambda_distortion", "lambda_tv", "lambda_l1"):
             _checks.check_float(name, getattr(self, name), low=0.0)
         _checks.check_float("latent_opacity_gain", self.latent_opacity_gain, low=1.0, high=16.0)
-        if self.latent_background not in methods.LATENT_BACKGROUNDS:
-            raise ValueError(
-                f"latent_background must be one of {methods.LATENT_BACKGROUNDS}, "
-                f"got {self.latent_background!r}"
-            )
+        methods.check_latent_background(self.latent_background)
         head = "albedo" if self.method == "dreamfusion" else "latent"
         if self.field.head != head:
             object.__setattr__(self, "field", replace(self.field, head=head))
@@ -261,6 +248,14 @@ def sub_configs_to_dict(cfg) -> dict:
         value = getattr(cfg, name)
         data[name] = None if value is None else value.to_dict()
     return data
+
+
+def entropy_ramp_factor(step: int, steps: int, ramp: float) -> float:
+    """The entropy weight's factor at ``step`` of ``steps``: ``min(1, step / (ramp * steps))``
+    (1 throughout when ``ramp`` is 0)."""
+    if ramp <= 0.0:
+        return 1.0
+    return min(1.0, step / (ramp * steps))
 
 
 def build_field(cfg, generator: torch.Generator | None = None):
