@@ -80,6 +80,21 @@ def test_each_method_gets_its_own_tensorf_blob_and_gain():
     assert GenerateConfig(prompt="a red cube", tensorf=mine).tensorf.blob_outer_slope == 0.7
 
 
+
+def test_optimisation_defaults_per_backend_and_method():
+    """DreamFusion on TensoRF trains at lr 0.02 with entropy 100; every other pair keeps 0.01 and
+    0.01; a value given is kept, and a stored config (explicit values) loads as it was."""
+    df = GenerateConfig(prompt="a banana")
+    assert (df.lr, df.lambda_entropy) == (0.02, 100.0)
+    for method, backend in (("latent-nerf", "tensorf"), ("dreamfusion", "ngp")):
+        other = GenerateConfig(prompt="a banana", method=method, backend=backend)
+        assert (other.lr, other.lambda_entropy) == (0.01, 0.01), (method, backend)
+    mine = GenerateConfig(prompt="a banana", lr=0.05, lambda_entropy=0.0)
+    assert (mine.lr, mine.lambda_entropy) == (0.05, 0.0)
+    old = df.to_dict() | {"lr": 0.01, "lambda_entropy": 0.01}
+    assert GenerateConfig.from_dict(old).lambda_entropy == 0.01
+
+
 def test_backend_config_errors():
     with pytest.raises(ValueError, match="backend must be one of"):
         GenerateConfig(prompt="a red cube", backend="mipnerf")

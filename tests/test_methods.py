@@ -176,3 +176,27 @@ def test_a_latent_nerf_step_over_the_encoded_background():
     assert views.rgb.shape == (2, 64, 64, 3) and bool(torch.isfinite(views.rgb).all())
     with pytest.raises(ValueError, match="latent_background"):
         GenerateConfig(prompt="a red cube", method="latent-nerf", latent_background="grey")
+
+
+def test_encoded_from_renders_over_white_first_then_encoded():
+    """``encoded_from=0.5`` of 4 steps: steps 0 and 1 are the white run's exactly (same losses),
+    steps 2 and 3 use the encoded background; bad values name the option."""
+    from warpnerf.trainer import GenerateConfig, Trainer
+
+    base = dict(prompt="a red cube", method="latent-nerf", steps=4, seed=3)
+    white = Trainer(GenerateConfig(**base), load_prior())
+    switch = Trainer(
+        GenerateConfig(**base, latent_background="encoded", encoded_from=0.5), load_prior()
+    )
+    seen = []
+    for _ in range(2):
+        seen.append(switch.latent_background_now())
+        assert switch.train_step()["loss"] == white.train_step()["loss"]
+    for _ in range(2):
+        seen.append(switch.latent_background_now())
+        switch.train_step()
+    assert seen == ["white", "white", "encoded", "encoded"]
+    with pytest.raises(ValueError, match="encoded_from needs latent_background 'encoded'"):
+        GenerateConfig(**base, encoded_from=0.5)
+    with pytest.raises(ValueError, match="encoded_from must be"):
+        GenerateConfig(**base, latent_background="encoded", encoded_from=1.5)

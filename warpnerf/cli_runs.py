@@ -40,7 +40,10 @@ def add_parsers(commands) -> None:
     gen.add_argument("--t-schedule", help="max-t schedule: constant, constant:V, linear:END, ...")
     gen.add_argument("--guidance", type=float, help="classifier-free guidance scale of SDS")
     gen.add_argument(
-        "--lr", type=float, help="Adam learning rate of the hash table or TensoRF factors (0.01)"
+        "--lr",
+        type=float,
+        help="Adam learning rate of the hash table or TensoRF factors "
+        "(default 0.02 for DreamFusion on TensoRF, else 0.01)",
     )
     gen.add_argument(
         "--lr-decay", type=float, help="learning-rate factor over the run, exponential (0, 1]"
@@ -57,9 +60,16 @@ def add_parsers(commands) -> None:
         "or the VAE's own around each render (encoded; docs/results.md section 7)",
     )
     gen.add_argument(
+        "--encoded-from",
+        type=float,
+        help="Latent-NeRF with --latent-background encoded: fraction of the run over the white "
+        "latent first (default 0)",
+    )
+    gen.add_argument(
         "--lambda-entropy",
         type=float,
-        help="weight of the opacity entropy regulariser (default 0.01)",
+        help="weight of the opacity entropy regulariser "
+        "(default 100 for DreamFusion on TensoRF, else 0.01)",
     )
     gen.add_argument(
         "--entropy-ramp",
@@ -158,6 +168,7 @@ def _generate(args) -> int:
             ("latent_background", "latent_background"),
             ("lambda_entropy", "lambda_entropy"),
             ("entropy_ramp", "entropy_ramp"),
+            ("encoded_from", "encoded_from"),
             ("batch", "batch"),
             ("resolution", "resolution"),
         ):

@@ -53,6 +53,14 @@ DEFAULT_BACKEND = "tensorf"
 #: Latent-NeRF keeps the linear blob: without its steep outer part the latent head grows past
 #: the cube (0.723 against 0.881) and the cylinder (docs/results.md, section 6).
 METHOD_TENSORF = {"dreamfusion": {"blob_outer_slope": 0.4}, "latent-nerf": {}}
+#: Optimisation defaults (``GenerateConfig.lr`` and ``lambda_entropy`` when not given) per
+#: (backend, method); every pair not listed gets ``BASE_OPTIM``. DreamFusion on TensoRF trains its
+#: factors at 0.02 with entropy 100, which raises the thin banana's densities (99.9th percentile
+#: 14.6 against 6.6). Paired with 0.01 / 0.01 over the ten prompts at seed 0: mean IoU 0.873
+#: against 0.854 on the session-7 prior (banana 0.830 against 0.734, castle 0.926 against 0.848,
+#: cone 0.896 against 0.928), 0.846 against 0.835 on the one before (docs/results.md, section 8).
+BASE_OPTIM = {"lr": 1e-2, "lambda_entropy": 1e-2}
+METHOD_OPTIM = {("tensorf", "dreamfusion"): {"lr": 2e-2, "lambda_entropy": 100.0}}
 
 
 @dataclass(frozen=True)
@@ -83,8 +91,9 @@ class GenerateConfig:
     """DreamFusion render side, upsampled (bilinear) to the prior's image size when lower.
     32 measured against 64 on the cube, side by side (1 torch thread, a busy machine): 0.37 vs
     1.05 s/step (28.5k vs 114k samples) and IoU 0.848 vs 0.844 after 600 steps."""
-    lr: float = 1e-2
-    """Adam learning rate of the hash table."""
+    lr: float | None = None
+    """Adam learning rate of the hash table or the TensoRF factors; None: the backend and
+    method's default (``METHOD_OPTIM``, else ``BASE_OPTIM``)."""
     lr_mlp: float = 1e-3
     """Adam learning rate of the MLP."""
     lr_decay: float = 1.0
@@ -92,8 +101,9 @@ class GenerateConfig:
     ``lr(step) = lr * lr_decay ** (step / steps)`` (1: constant)."""
     lambda_opacity: float = 0.0
     """Weight of the opacity sparsity regulariser."""
-    lambda_entropy: float = 1e-2
-    """Weight of the opacity entropy regulariser."""
+    lambda_entropy: float | None = None
+    """Weight of the opacity entropy regulariser; None: the backend and method's default
+    (``METHOD_OPTIM``, else ``BASE_OPTIM``)."""
     entropy_ramp: float = 0.0
     """Fraction of the run over which the entropy weight rises linearly from 0 to
     ``lambda_entropy`` (stable-dreamfusion ramps over half the run); 0: full weight from the
@@ -134,6 +144,11 @@ class GenerateConfig:
     (``methods.encoded_background``: no growth, but 1.45x the step, and with the entropy weight
     it needs, 100, better cubes and cylinders and worse spheres, cones, tori and castles;
     docs/results.md, section 7)."""
+    encoded_from: float = 0.0
+    """Latent-NeRF with ``latent_background="encoded"``: the fraction of the run rendered over
+    the white latent before the encoded background takes over (0: encoded from the first
+    step). The white latent shapes the object early; from then on the encoded one stops the
+    growth it would cause (docs/results.md, section 8)."""
     field: FieldConfig = dc_field(default_factory=FieldConfig)
     render: RenderConfig = dc_field(default_factory=RenderConfig)
     shading: methods.ShadingConfig = dc_field(default_factory=methods.ShadingConfig)
@@ -149,6 +164,9 @@ class GenerateConfig:
             raise ValueError(f"method must be one of {methods.METHODS}, got {self.method!r}")
         if self.steps is None:
             object.__setattr__(self, "steps", DEFAULT_STEPS[self.method])
+        for name, value in optim_defaults(self.backend, self.method).items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         _checks.check_float("entropy_ramp", self.entropy_ramp, low=0.0, high=1.0)
         _checks.check_int("steps", self.steps, low=1)
         _checks.check_int("seed", self.seed, low=0)
@@ -175,6 +193,11 @@ class GenerateConfig:
             _checks.check_float(name, getattr(self, name), low=0.0)
         _checks.check_float("latent_opacity_gain", self.latent_opacity_gain, low=1.0, high=16.0)
         methods.check_latent_background(self.latent_background)
+        _checks.check_float("encoded_from", self.encoded_from, low=0.0, high=1.0)
+        if self.encoded_from and self.latent_background != "encoded":
+            raise ValueError(
+                f"encoded_from needs latent_background 'encoded', got {self.latent_background!r}"
+            )
         head = "albedo" if self.method == "dreamfusion" else "latent"
         if self.field.head != head:
             object.__setattr__(self, "field", replace(self.field, head=head))
@@ -197,6 +220,11 @@ class GenerateConfig:
 
     def to_dict(self) -> dict:
         return sub_configs_to_dict(self)
+
+
+def optim_defaults(backend: str, method: str) -> dict:
+    """The default ``lr`` and ``lambda_entropy`` of a run of ``method`` on ``backend``."""
+    return {**BASE_OPTIM, **METHOD_OPTIM.get((backend, method), {})}
 
 
 def resolve_backend(cfg, head: str) -> None:
@@ -373,8 +401,16 @@ class Trainer:
             background=self.background,
             render=cfg.render,
             opacity_gain=cfg.latent_opacity_gain,
-            latent_background=cfg.latent_background,
+            latent_background=self.latent_background_now(),
         )
+
+    def latent_background_now(self) -> str:
+        """Latent-NeRF's background at this step: ``white`` during the first ``encoded_from``
+        of an ``encoded`` run, else ``config.latent_background``."""
+        cfg = self.config
+        if cfg.latent_background == "encoded" and self.step < round(cfg.encoded_from * cfg.steps):
+            return "white"
+        return cfg.latent_background
 
     def train_step(self) -> dict:
         """One optimizer step; returns its log record."""
