@@ -80,7 +80,6 @@ def test_each_method_gets_its_own_tensorf_blob_and_gain():
     assert GenerateConfig(prompt="a red cube", tensorf=mine).tensorf.blob_outer_slope == 0.7
 
 
-
 def test_optimisation_defaults_per_backend_and_method():
     """DreamFusion on TensoRF trains at lr 0.02 with entropy 100; every other pair keeps 0.01 and
     0.01; a value given is kept, and a stored config (explicit values) loads as it was."""
