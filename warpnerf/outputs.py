@@ -66,7 +66,7 @@ def render_views(trainer, cameras: Cameras, shading: str = "lambertian", chunk: 
                 render=cfg.render,
                 opacity_gain=cfg.latent_opacity_gain,
                 resolution=side,
-                latent_background=cfg.latent_background,
+                latent_background=trainer.latent_background_now(),
             )
             rgbs.append(prior.decode_latents(latents).float().clamp(0, 1))
             opacities.append(render_images(field, grid, cams, config=cfg.render).opacity)

@@ -203,7 +203,7 @@ def render_view(trainer, pose: ViewPose, mode: str) -> np.ndarray:
         out = render_rays(field, grid, origins, dirs, background=bg, config=cfg)
         gain = trainer.config.latent_opacity_gain
         color = gain_opacity(out.color, out.opacity, bg, gain).reshape(1, h, w, -1)
-        if trainer.config.latent_background == "encoded":
+        if trainer.latent_background_now() == "encoded":
             opacity = out.opacity.reshape(1, h, w)
             color = encoded_background(trainer.prior, color, opacity, bg.reshape(1, h, w, -1), gain)
         latents = color.permute(0, 3, 1, 2)
