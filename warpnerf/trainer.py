@@ -136,7 +136,7 @@ class GenerateConfig:
     """Weight of the L1 norm of TensoRF's density factors (tensorf)."""
     latent_opacity_gain: float = 2.0
     """Latent-NeRF: the exponent k of the VAE-calibrated blend ``methods.gain_opacity`` (1: the
-    linear blend). 2 fits the embedded VAE (``methods.measure_opacity_gain``: 2.1); measure it
+    linear blend). 2 fits the embedded VAE (``methods.measure_opacity_gain``: 2.05); measure it
     for another prior."""
     latent_background: str = "white"
     """Latent-NeRF's background latents, one of ``methods.LATENT_BACKGROUNDS``: ``white``, the
