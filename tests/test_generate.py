@@ -204,6 +204,7 @@ def _cli(argv, capsys) -> tuple[int, str]:
         (["generate", "a red cube", "--latent-opacity-gain", "0.5"], "latent_opacity_gain must be"),
         (["generate", "a red cube", "--lr", "0"], "lr must be"),
         (["generate", "a red cube", "--lambda-entropy", "-1"], "lambda_entropy must be"),
+        (["generate", "a red cube", "--perp-neg", "-1"], "perp_neg must be"),
         (["generate", "a red cube", "--entropy-ramp", "2"], "entropy_ramp must be"),
         (["generate", "a red cube", "--latent-background", "grey"], "invalid choice: 'grey'"),
     ],

@@ -200,3 +200,38 @@ def test_encoded_from_renders_over_white_first_then_encoded():
         GenerateConfig(**base, encoded_from=0.5)
     with pytest.raises(ValueError, match="encoded_from must be"):
         GenerateConfig(**base, latent_background="encoded", encoded_from=1.5)
+
+
+def test_perp_neg_gives_front_and_back_cameras_the_opposite_view_as_negative(monkeypatch):
+    """The trainer's Perp-Neg negatives: back cameras get "<prompt>, front view", front cameras
+    "back view", side and top cameras none; weight 0 never calls it. Defaults per method."""
+    from warpnerf import sds
+    from warpnerf.cameras import Cameras
+    from warpnerf.trainer import GenerateConfig, Trainer
+
+    assert GenerateConfig(prompt="a castle").perp_neg == 1.0
+    assert GenerateConfig(prompt="a castle", method="latent-nerf").perp_neg == 0.0
+    with pytest.raises(ValueError, match="perp_neg must be"):
+        GenerateConfig(prompt="a castle", perp_neg=-1.0)
+
+    seen = []
+    real = sds.perp_neg_noise
+
+    def spy(prior, noisy, t, text, scale, negative):
+        seen.append(negative)
+        return real(prior, noisy, t, text, scale, negative)
+
+    monkeypatch.setattr(sds, "perp_neg_noise", spy)
+    # azimuth 0 is front, 90 side, 180 back; elevation 80 is top (the benchmark's view words)
+    cams = Cameras([180.0, 0.0, 90.0, 0.0], [10.0, 10.0, 10.0, 80.0], 2.3, 45.0, resolution=16)
+    monkeypatch.setattr("warpnerf.trainer.sample_training_cameras", lambda *a, **k: cams)
+    base = dict(prompt="a castle", method="latent-nerf", steps=2, batch=4, seed=1)
+    trainer = Trainer(GenerateConfig(**base, perp_neg=2.0), load_prior())
+    trainer.train_step()
+    assert cams.view_words() == ["back", "front", "side", "top"]
+    (negative,) = seen
+    assert negative.weight == 2.0 and negative.mask.tolist() == [True, True, False, False]
+    assert torch.equal(negative.embeddings[0], trainer.embedding("front")[0])
+    assert torch.equal(negative.embeddings[1], trainer.embedding("back")[0])
+    Trainer(GenerateConfig(**base, perp_neg=0.0), load_prior()).train_step()
+    assert len(seen) == 1

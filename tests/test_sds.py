@@ -14,8 +14,10 @@ from warpnerf.sds import (
     AdaptiveMaxT,
     ConstantMaxT,
     LinearMaxT,
+    PerpNeg,
     clip_gradient_norm,
     parse_t_schedule,
+    perp_neg_noise,
     sample_timesteps,
     schedule_from_config,
     sds_gradient,
@@ -305,6 +307,82 @@ def test_sds_gradient_is_weighted_guided_minus_true_noise(device):
     # z - (z - g) is g up to two roundings: |error| <= 2u (|z| + |g|) elementwise.
     bound = 2 * U64 * (z.detach().abs() + r.grad.abs())
     assert bool(((z.grad - r.grad).abs() <= bound).all())
+
+
+def _perp_neg_case(device):
+    # Three candidates: with two, every guided prediction lies on one line and nothing is
+    # perpendicular.
+    candidates = torch.rand(3, 3, 8, 8, generator=_gen(6), dtype=torch.float64) * 2 - 1
+    oracle = OraclePrior(candidates.to(device), {"a": [0], "b": [1], "c": [2]})
+    g = _gen(12)
+    x_t = torch.randn(3, 3, 8, 8, generator=g, dtype=torch.float64).to(device)
+    # high noise, so that the unconditional posterior weighs all three candidates
+    t = torch.tensor([950, 970, 990], device=device)
+    cond = oracle.encode_text(["a", "a", "b"])
+    neg = oracle.encode_text(["b", "b", "a"])
+    return oracle, x_t, t, cond, neg
+
+
+def test_perp_neg_removes_the_perpendicular_negative_row_by_row(device):
+    """Against a reference in separate U-Net calls: masked rows lose w times the part of
+    eps_n - eps_u perpendicular to eps_c - eps_u, the others are plain CFG."""
+    oracle, x_t, t, cond, neg = _perp_neg_case(device)
+    s, w = 7.5, 1.5
+    mask = torch.tensor([True, False, True])
+    got = perp_neg_noise(oracle, x_t, t, cond, s, PerpNeg(neg, mask, w))
+
+    eps_u = oracle.predict_noise(x_t, t, oracle.encode_unconditional().expand(3, -1, -1))
+    d_c = oracle.predict_noise(x_t, t, cond) - eps_u
+    d_n = oracle.predict_noise(x_t, t, neg) - eps_u
+    for i in range(3):
+        want = eps_u[i] + s * d_c[i]
+        if mask[i]:
+            unit = d_c[i].flatten() / d_c[i].norm()
+            perp = d_n[i] - (d_n[i].flatten() @ unit) * unit.view_as(d_n[i])
+            assert perp.norm() > 1e-3  # the case is not degenerate
+            want = want - s * w * perp
+            # what Perp-Neg changed is orthogonal to the guidance direction
+            change = (got[i] - eps_u[i] - s * d_c[i]).flatten()
+            assert abs(float(change @ unit)) < 1e-9 * float(change.norm() + 1)
+        torch.testing.assert_close(got[i], want, rtol=0, atol=1e-10)
+
+
+def test_perp_neg_without_weight_or_negatives_is_plain_cfg(device):
+    oracle, x_t, t, cond, neg = _perp_neg_case(device)
+    cfg = oracle.predict_noise_cfg(x_t, t, cond, 7.5)
+    for mask, w in ((torch.tensor([True, True, True]), 0.0), (torch.zeros(3, dtype=bool), 2.0)):
+        got = perp_neg_noise(oracle, x_t, t, cond, 7.5, PerpNeg(neg, mask, w))
+        torch.testing.assert_close(got, cfg, rtol=0, atol=1e-12)
+
+
+def test_sds_gradient_guides_through_perp_neg(device):
+    oracle, x_t, t, cond, neg = _perp_neg_case(device)
+    z = x_t.clone()  # any latents: the noise is given
+    eps = torch.randn(z.shape, generator=_gen(3), dtype=torch.float64).to(device)
+    negative = PerpNeg(neg, torch.tensor([True, False, True]), 1.0)
+    r = sds_gradient(oracle, z, cond, t, 7.5, noise=eps, negative=negative)
+    want = perp_neg_noise(oracle, r.noisy, t, cond, 7.5, negative)
+    torch.testing.assert_close(r.eps_guided, want, rtol=0, atol=0)
+    plain = sds_gradient(oracle, z, cond, t, 7.5, noise=eps)
+    assert not torch.allclose(plain.grad, r.grad)
+
+
+@pytest.mark.parametrize(
+    "negative, match",
+    [
+        (
+            lambda neg: PerpNeg(neg, torch.tensor([True, False]), 1.0),
+            "negative.mask must have shape",
+        ),
+        (lambda neg: PerpNeg(neg, torch.tensor([1, 0, 1]), 1.0), "negative.mask must have dtype"),
+        (lambda neg: PerpNeg(neg[:2], torch.ones(3, dtype=bool), 1.0), "negative.embeddings"),
+        (lambda neg: PerpNeg(neg, torch.ones(3, dtype=bool), -1.0), "negative.weight"),
+    ],
+)
+def test_perp_neg_rejects_bad_negatives(negative, match):
+    oracle, x_t, t, cond, neg = _perp_neg_case("cpu")
+    with pytest.raises((TypeError, ValueError), match=match):
+        perp_neg_noise(oracle, x_t, t, cond, 7.5, negative(neg))
 
 
 def test_sds_loss_gradient_is_exactly_grad_when_representable():

@@ -72,6 +72,12 @@ def add_parsers(commands) -> None:
         "(default 100 for DreamFusion on TensoRF, else 0.01)",
     )
     gen.add_argument(
+        "--perp-neg",
+        type=float,
+        help="weight of view-negative Perp-Neg guidance against the Janus problem: back views "
+        "take the front view as their negative (default 1 for DreamFusion, 0 for Latent-NeRF)",
+    )
+    gen.add_argument(
         "--entropy-ramp",
         type=float,
         help="fraction of the run over which the entropy weight rises from 0 (default 0)",
@@ -168,6 +174,7 @@ def _generate(args) -> int:
             ("latent_background", "latent_background"),
             ("lambda_entropy", "lambda_entropy"),
             ("entropy_ramp", "entropy_ramp"),
+            ("perp_neg", "perp_neg"),
             ("encoded_from", "encoded_from"),
             ("batch", "batch"),
             ("resolution", "resolution"),

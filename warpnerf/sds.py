@@ -35,6 +35,18 @@ threestudio) by default, against SD's usual 7.5 for sampling. The embedded prior
 ``prior.guidance_scale`` (10, from its ``warpnerf_prior.json``: the scale its DDIM samples were
 checked at); the oracle prior's is 1 (its conditional is exact).
 
+View-negative guidance (``PerpNeg``, Perp-Neg: Armandpour et al. 2023): a camera with a
+negative prompt (DreamFusion's back views take "<prompt>, front view", its front views "back
+view", ``OPPOSITE_VIEW``) removes from the guidance direction the part of the negative's that is
+perpendicular to it::
+
+    d_c = eps_c - eps_u,   d_n = eps_n - eps_u,   d_perp = d_n - (<d_n, d_c> / |d_c|^2) d_c
+    eps_hat = eps_u + s (d_c - w d_perp)
+
+What the two views share (the object) lies along ``d_c`` and stays; what makes a front a front
+(the castle's door) is pushed out of the back views. It costs one more U-Net pass for each camera
+that has a negative.
+
 Randomness comes only from the caller's ``torch.Generator``, drawn on its device and then moved
 (a seed gives the same draws on every device). Nothing sanitises NaN or inf: non-finite input is
 an error, and so is a non-finite prediction (``FloatingPointError``).
@@ -373,6 +385,64 @@ class SDSResult(NamedTuple):
     weights: torch.Tensor
 
 
+#: The view word whose prompt is each view word's Perp-Neg negative; the others have none.
+OPPOSITE_VIEW = {"front": "back", "back": "front"}
+
+
+@dataclass(frozen=True)
+class PerpNeg:
+    """Negative prompts for Perp-Neg guidance (module docstring), one per camera.
+
+    Attributes:
+        embeddings: [B, L, D] the negative prompts' embeddings (any rows where ``mask`` is
+            False are ignored). mask: [B] bool, which cameras have a negative.
+        weight: w >= 0, how much of the perpendicular negative to remove (0: plain CFG).
+    """
+
+    embeddings: torch.Tensor
+    mask: torch.Tensor
+    weight: float
+
+
+def perp_neg_noise(
+    prior: Prior,
+    noisy: torch.Tensor,
+    t: torch.Tensor,
+    text_embeddings: torch.Tensor,
+    guidance_scale: float,
+    negative: PerpNeg,
+) -> torch.Tensor:
+    """[B, C, h, w] Perp-Neg guided noise (module docstring), no grad; rows without a negative
+    get plain CFG. One batched U-Net call over the B unconditional, B conditional and the masked
+    negative rows."""
+    b = noisy.shape[0]
+    check_tensor("negative.embeddings", negative.embeddings, shape=tuple(text_embeddings.shape))
+    check_tensor("negative.mask", negative.mask, shape=(b,), dtypes=(torch.bool,))
+    weight = check_float("negative.weight", negative.weight, low=0.0)
+    mask = negative.mask.to(noisy.device)
+    rows = mask.nonzero().flatten()
+    uncond = prior.encode_unconditional().to(text_embeddings.dtype).expand(b, -1, -1)
+    neg = negative.embeddings.to(device=text_embeddings.device, dtype=text_embeddings.dtype)
+    with torch.no_grad():
+        eps = prior.predict_noise(
+            torch.cat([noisy, noisy, noisy[rows]]),
+            torch.cat([t, t, t[rows]]),
+            torch.cat([uncond, text_embeddings, neg[rows]]),
+        )
+        eps_u, eps_c, eps_n = eps[:b], eps[b : 2 * b], eps[2 * b :]
+        d_c = eps_c - eps_u
+        guided = d_c.clone()
+        if len(rows) and weight:
+            d_n = eps_n - eps_u[rows]
+            pos = d_c[rows]
+            dims = tuple(range(1, pos.dim()))
+            along = (d_n * pos).sum(dims, keepdim=True) / (pos * pos).sum(dims, keepdim=True).clamp(
+                min=torch.finfo(pos.dtype).tiny
+            )
+            guided[rows] = pos - weight * (d_n - along * pos)
+        return eps_u + guidance_scale * guided
+
+
 def sds_gradient(
     prior: Prior,
     latents: torch.Tensor,
@@ -382,6 +452,7 @@ def sds_gradient(
     weighting: Weighting = weight_one_minus_alpha,
     noise: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    negative: PerpNeg | None = None,
 ) -> SDSResult:
     """The SDS gradient ``w(t) (eps_hat - eps)`` of ``latents`` (module docstring); no U-Net grad.
 
@@ -394,6 +465,7 @@ def sds_gradient(
         weighting: w(alphas_cumprod [T], t [B]) -> [B], e.g. a value of ``WEIGHTINGS``.
         noise: [B, C, h, w] eps to use (tests); ``None``: drawn from ``generator``.
         generator: the run's generator for the noise (not together with ``noise``).
+        negative: Perp-Neg negatives (``perp_neg_noise``); None: plain CFG.
 
     Raises:
         TypeError / ValueError: bad arguments (named). FloatingPointError: the prior predicted
@@ -422,7 +494,11 @@ def sds_gradient(
     abar = alphas64[t].view(-1, 1, 1, 1)
     with torch.no_grad():
         noisy = abar.sqrt().to(z.dtype) * z + (1.0 - abar).sqrt().to(z.dtype) * noise
-        eps_guided = prior.predict_noise_cfg(noisy, t, text_embeddings, guidance_scale).to(z.dtype)
+        if negative is None:
+            eps_guided = prior.predict_noise_cfg(noisy, t, text_embeddings, guidance_scale)
+        else:
+            eps_guided = perp_neg_noise(prior, noisy, t, text_embeddings, guidance_scale, negative)
+        eps_guided = eps_guided.to(z.dtype)
         if not bool(torch.isfinite(eps_guided).all()):
             raise FloatingPointError("the prior's guided noise prediction has NaN or inf")
         grad = weights.view(-1, 1, 1, 1) * (eps_guided - noise)

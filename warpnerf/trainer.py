@@ -60,6 +60,11 @@ METHOD_TENSORF = {"dreamfusion": {"blob_outer_slope": 0.4}, "latent-nerf": {}}
 #: against 0.854 on the session-7 prior (banana 0.830 against 0.734, castle 0.926 against 0.848,
 #: cone 0.896 against 0.928), 0.846 against 0.835 on the one before (docs/results.md, section 8).
 BASE_OPTIM = {"lr": 1e-2, "lambda_entropy": 1e-2}
+#: Perp-Neg weight per method (``GenerateConfig.perp_neg`` when not given). DreamFusion's castle
+#: drew its door on the back as well (Janus 1.00 in three of four runs); with the front view as
+#: the back views' negative, Janus 0.00 at weights 1 and 3 and IoU 0.925 / 0.912 against 0.926
+#: (seed 0; docs/results.md, section 9). Latent-NeRF's castle scores 0 without it.
+METHOD_PERP_NEG = {"dreamfusion": 1.0, "latent-nerf": 0.0}
 METHOD_OPTIM = {("tensorf", "dreamfusion"): {"lr": 2e-2, "lambda_entropy": 100.0}}
 
 
@@ -108,6 +113,10 @@ class GenerateConfig:
     """Fraction of the run over which the entropy weight rises linearly from 0 to
     ``lambda_entropy`` (stable-dreamfusion ramps over half the run); 0: full weight from the
     first step."""
+    perp_neg: float | None = None
+    """Weight of view-negative Perp-Neg guidance (``sds.PerpNeg``: back views take the front
+    view's prompt as their negative, front views the back's); 0: plain CFG; None: the method's
+    default (``METHOD_PERP_NEG``). Costs one more U-Net pass per front or back camera."""
     lambda_orientation: float = 1e-2
     """Weight of the orientation regulariser (shaded steps)."""
     grid_resolution: int = 64
@@ -167,6 +176,9 @@ class GenerateConfig:
         for name, value in optim_defaults(self.backend, self.method).items():
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
+        if self.perp_neg is None:
+            object.__setattr__(self, "perp_neg", METHOD_PERP_NEG[self.method])
+        _checks.check_float("perp_neg", self.perp_neg, low=0.0, high=100.0)
         _checks.check_float("entropy_ramp", self.entropy_ramp, low=0.0, high=1.0)
         _checks.check_int("steps", self.steps, low=1)
         _checks.check_int("seed", self.seed, low=0)
@@ -436,8 +448,23 @@ class Trainer:
             gen,
             device=self.prior.device,
         )
+        negative = None
+        if cfg.perp_neg:
+            opposite = [sds.OPPOSITE_VIEW.get(w) for w in words]
+            negative = sds.PerpNeg(
+                torch.cat([self.embedding(o or w) for o, w in zip(opposite, words, strict=True)]),
+                torch.tensor([o is not None for o in opposite]),
+                cfg.perp_neg,
+            )
         result = sds.sds_gradient(
-            self.prior, latents, text, t, cfg.guidance_scale, self.weighting, generator=gen
+            self.prior,
+            latents,
+            text,
+            t,
+            cfg.guidance_scale,
+            self.weighting,
+            generator=gen,
+            negative=negative,
         )
         loss_sds = sds.sds_loss(latents, result.grad) / cfg.batch
         opacity = out.opacity.clamp(1e-5, 1.0 - 1e-5)
