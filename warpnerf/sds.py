@@ -44,8 +44,8 @@ perpendicular to it::
     eps_hat = eps_u + s (d_c - w d_perp)
 
 What the two views share (the object) lies along ``d_c`` and stays; what makes a front a front
-(the castle's door) is pushed out of the back views. It costs one more U-Net pass for each camera
-that has a negative.
+(a bird's face and beak) is pushed out of the back views. It costs one more U-Net pass for each
+camera that has a negative.
 
 Randomness comes only from the caller's ``torch.Generator``, drawn on its device and then moved
 (a seed gives the same draws on every device). Nothing sanitises NaN or inf: non-finite input is
