@@ -416,6 +416,7 @@ def perp_neg_noise(
     get plain CFG. One batched U-Net call over the B unconditional, B conditional and the masked
     negative rows."""
     b = noisy.shape[0]
+    guidance_scale = check_float("guidance_scale", guidance_scale, low=0.0)
     check_tensor("negative.embeddings", negative.embeddings, shape=tuple(text_embeddings.shape))
     check_tensor("negative.mask", negative.mask, shape=(b,), dtypes=(torch.bool,))
     weight = check_float("negative.weight", negative.weight, low=0.0)

@@ -60,12 +60,12 @@ METHOD_TENSORF = {"dreamfusion": {"blob_outer_slope": 0.4}, "latent-nerf": {}}
 #: against 0.854 on the session-7 prior (banana 0.830 against 0.734, castle 0.926 against 0.848,
 #: cone 0.896 against 0.928), 0.846 against 0.835 on the one before (docs/results.md, section 8).
 BASE_OPTIM = {"lr": 1e-2, "lambda_entropy": 1e-2}
+METHOD_OPTIM = {("tensorf", "dreamfusion"): {"lr": 2e-2, "lambda_entropy": 100.0}}
 #: Perp-Neg weight per method (``GenerateConfig.perp_neg`` when not given). DreamFusion at 1 over
 #: the ten prompts (seed 0): mean IoU 0.881 against 0.873, the blue jay 0.789 against 0.713 with
 #: its back views now twice as close to the true back as to the true front (Janus 0.67 -> 0),
 #: at 1.05x the step (docs/results.md, section 9). Latent-NeRF keeps 0 (not measured with it).
 METHOD_PERP_NEG = {"dreamfusion": 1.0, "latent-nerf": 0.0}
-METHOD_OPTIM = {("tensorf", "dreamfusion"): {"lr": 2e-2, "lambda_entropy": 100.0}}
 
 
 @dataclass(frozen=True)
