@@ -173,11 +173,9 @@ class GenerateConfig:
             raise ValueError(f"method must be one of {methods.METHODS}, got {self.method!r}")
         if self.steps is None:
             object.__setattr__(self, "steps", DEFAULT_STEPS[self.method])
-        for name, value in optim_defaults(self.backend, self.method).items():
+        for name, value in method_defaults(self.backend, self.method).items():
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
-        if self.perp_neg is None:
-            object.__setattr__(self, "perp_neg", METHOD_PERP_NEG[self.method])
         _checks.check_float("perp_neg", self.perp_neg, low=0.0, high=100.0)
         _checks.check_float("entropy_ramp", self.entropy_ramp, low=0.0, high=1.0)
         _checks.check_int("steps", self.steps, low=1)
@@ -234,9 +232,11 @@ class GenerateConfig:
         return sub_configs_to_dict(self)
 
 
-def optim_defaults(backend: str, method: str) -> dict:
-    """The default ``lr`` and ``lambda_entropy`` of a run of ``method`` on ``backend``."""
-    return {**BASE_OPTIM, **METHOD_OPTIM.get((backend, method), {})}
+def method_defaults(backend: str, method: str) -> dict:
+    """The defaults of the ``GenerateConfig`` fields left None (``lr``, ``lambda_entropy``,
+    ``perp_neg``) for a run of ``method`` on ``backend``."""
+    optim = {**BASE_OPTIM, **METHOD_OPTIM.get((backend, method), {})}
+    return {**optim, "perp_neg": METHOD_PERP_NEG[method]}
 
 
 def resolve_backend(cfg, head: str) -> None:
