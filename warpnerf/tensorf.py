@@ -19,8 +19,9 @@ by Warp kernels (``warpnerf.ops.tensorf``; conventions in ``warpnerf.kernels.ten
   basis matrix (linear, no bias) to ``appearance_dim`` features, then by a small MLP (one
   hidden layer of ``hidden`` units, ReLU) to the head: ``albedo`` (3 channels through a
   sigmoid, DreamFusion) or ``latent`` (``latent_channels`` raw channels, Latent-NeRF). No view
-  direction: the score-distillation fields here are view-independent. The basis and the MLP
-  run in bfloat16 under CPU autocast when ``bf16`` is set, as NeRFField's MLP.
+  direction: the score-distillation fields here are view-independent. The MLP runs in
+  bfloat16 under CPU autocast when ``bf16`` is set, as NeRFField's MLP; the basis stays
+  float32 (faster: see ``forward``).
 
 Points outside the box are sampled at their **clamped** coordinates (the kernels clamp to the
 unit cube): the factors continue constantly outside, and the blob (which is computed from the
@@ -86,7 +87,8 @@ class TensoRFConfig:
     aabb: tuple[float, ...] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
     """The scene box mapped to the factors' unit cube."""
     bf16: bool = True
-    """Run the basis and head MLP in bfloat16 autocast (CPU AMX); outputs are float32."""
+    """Run the head MLP in bfloat16 autocast (CPU AMX; the basis stays float32); outputs are
+    float32."""
 
     def __post_init__(self) -> None:
         _checks.check_int("resolution", self.resolution, low=1, high=1024)
@@ -207,12 +209,16 @@ class TensoRFField(nn.Module):
         """World points [M, 3] float32 -> (density [M] >= 0, head [M, out_channels])."""
         unit = self._unit(points)
         density = self._density(points, unit)
-        features = vm_sample(unit, self.appearance_planes, self.appearance_lines)
+        # The basis stays float32 even with bf16: under autocast its weight gradient (27 x M
+        # times M x 36) cost 11-16 ms of a Latent-NeRF step in the trainer (0.2 ms alone);
+        # float32 basis, bf16 MLP: 0.091 -> 0.079 s/step (Latent-NeRF torus) and 0.184 -> 0.176
+        # (DreamFusion cube), alternated in one process, 1 thread.
+        features = self.basis(vm_sample(unit, self.appearance_planes, self.appearance_lines))
         if self.config.bf16 and features.device.type == "cpu":
             with torch.autocast("cpu", dtype=torch.bfloat16):
-                head = self.mlp(self.basis(features)).float()
+                head = self.mlp(features).float()
         else:
-            head = self.mlp(self.basis(features))
+            head = self.mlp(features)
         if self.config.head == "albedo":
             head = torch.sigmoid(head)
         return density, head
