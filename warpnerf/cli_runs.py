@@ -38,7 +38,12 @@ def add_parsers(commands) -> None:
     gen.add_argument("--out", help="run folder (default runs/<prompt>-<method>-s<seed>)")
     gen.add_argument("--prior", help="diffusers prior folder (default: the embedded prior)")
     gen.add_argument("--t-schedule", help="max-t schedule: constant, constant:V, linear:END, ...")
-    gen.add_argument("--guidance", type=float, help="classifier-free guidance scale of SDS")
+    gen.add_argument(
+        "--guidance",
+        type=float,
+        help="classifier-free guidance scale of SDS "
+        "(default 10 for DreamFusion, 7.5 for Latent-NeRF)",
+    )
     gen.add_argument(
         "--lr",
         type=float,
@@ -64,6 +69,13 @@ def add_parsers(commands) -> None:
         type=float,
         help="Latent-NeRF with --latent-background encoded: fraction of the run over the white "
         "latent first (default 0)",
+    )
+    gen.add_argument(
+        "--size-hold",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="Latent-NeRF on TensoRF: freeze the density once the object is as big as the "
+        "prior's own samples of the prompt (default on there)",
     )
     gen.add_argument(
         "--lambda-entropy",
@@ -175,6 +187,7 @@ def _generate(args) -> int:
             ("lambda_entropy", "lambda_entropy"),
             ("entropy_ramp", "entropy_ramp"),
             ("perp_neg", "perp_neg"),
+            ("size_hold", "size_hold"),
             ("encoded_from", "encoded_from"),
             ("batch", "batch"),
             ("resolution", "resolution"),

@@ -180,6 +180,11 @@ class TensoRFField(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    def density_parameters(self) -> list[nn.Parameter]:
+        """The parameters the density depends on (the density factors; the blob is fixed):
+        freezing them freezes the geometry and leaves the appearance free."""
+        return [self.density_planes, self.density_lines]
+
     def param_groups(self, lr: float, lr_mlp: float) -> list[dict]:
         """Adam groups: the factors at ``lr``, the basis matrix and head MLP at ``lr_mlp``
         (TensoRF trains its basis with the network's learning rate)."""

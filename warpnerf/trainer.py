@@ -32,6 +32,7 @@ from warpnerf.cameras import TRAINING_RANGES, CameraRanges, sample_training_came
 from warpnerf.field import FieldConfig, NeRFField
 from warpnerf.occupancy_grid import OccupancyGrid
 from warpnerf.renderer import RenderConfig
+from warpnerf.size_hold import SizeHold, SizeHoldConfig, prior_area, render_area
 
 #: Steps per method when not given. Latent-NeRF's objects keep growing over a run (docs/results.md,
 #: section 6): the cube and cylinder peak at 150-250 steps, the cone and castle need 800. Over the
@@ -66,6 +67,17 @@ METHOD_OPTIM = {("tensorf", "dreamfusion"): {"lr": 2e-2, "lambda_entropy": 100.0
 #: its back views now twice as close to the true back as to the true front (Janus 0.67 -> 0),
 #: at 1.05x the step (docs/results.md, section 9). Latent-NeRF keeps 0 (not measured with it).
 METHOD_PERP_NEG = {"dreamfusion": 1.0, "latent-nerf": 0.0}
+#: Guidance scale per method (``GenerateConfig.guidance_scale`` when not given; the probe: 10
+#: beat 30). Latent-NeRF's objects grow less at lower guidance: over white at seed 0, the torus
+#: 0.758 / 0.801 / 0.834 and the cylinder 0.833 / 0.858 / 0.866 at 10 / 7.5 / 5, the cone 0.859 /
+#: 0.855 / 0.843 (docs/results.md, section 10).
+METHOD_GUIDANCE = {"dreamfusion": 10.0, "latent-nerf": 7.5}
+#: Whether the size hold (``warpnerf.size_hold``) is on, per (backend, method), when
+#: ``GenerateConfig.size_hold`` is not given: Latent-NeRF on TensoRF (the hold needs a density
+#: separate from the colour). At guidance 7.5, seed 0: the torus 0.856 against 0.801 unheld,
+#: the sphere 0.952 (held at step 350); the cylinder, cone and cube never reach the prior's
+#: size and run as without it (docs/results.md, section 10).
+METHOD_SIZE_HOLD = {("tensorf", "latent-nerf"): True}
 
 
 @dataclass(frozen=True)
@@ -82,8 +94,8 @@ class GenerateConfig:
     """Seed of the run's generator and of the field's initialisation."""
     prior: str | None = None
     """A diffusers prior folder; None is the embedded prior."""
-    guidance_scale: float = 10.0
-    """Classifier-free guidance scale of SDS (the probe: 10 beat 30)."""
+    guidance_scale: float | None = None
+    """Classifier-free guidance scale of SDS; None: the method's default (``METHOD_GUIDANCE``)."""
     t_min: float = 0.02
     """Lowest t as a fraction of the prior's timesteps."""
     t_schedule: str = "constant"
@@ -153,6 +165,11 @@ class GenerateConfig:
     (``methods.encoded_background``: no growth, but 1.45x the step, and with the entropy weight
     it needs, 100, better cubes and cylinders and worse spheres, cones, tori and castles;
     docs/results.md, section 7)."""
+    size_hold: bool | None = None
+    """Latent-NeRF on TensoRF: freeze the density once the object is as big as the prior's own
+    samples of the prompt (``warpnerf.size_hold``); None: the default (``METHOD_SIZE_HOLD``)."""
+    hold: SizeHoldConfig = dc_field(default_factory=SizeHoldConfig)
+    """The size hold's check interval and target samples."""
     encoded_from: float = 0.0
     """Latent-NeRF with ``latent_background="encoded"``: the fraction of the run rendered over
     the white latent before the encoded background takes over (0: encoded from the first
@@ -204,6 +221,15 @@ class GenerateConfig:
         _checks.check_float("latent_opacity_gain", self.latent_opacity_gain, low=1.0, high=16.0)
         methods.check_latent_background(self.latent_background)
         _checks.check_float("encoded_from", self.encoded_from, low=0.0, high=1.0)
+        if not isinstance(self.size_hold, bool):
+            raise TypeError(f"size_hold must be a bool, got {self.size_hold!r}")
+        if not isinstance(self.hold, SizeHoldConfig):
+            raise TypeError(f"hold must be a SizeHoldConfig, got {type(self.hold).__name__}")
+        if self.size_hold and (self.method, self.backend) != ("latent-nerf", "tensorf"):
+            raise ValueError(
+                "size_hold needs method 'latent-nerf' on backend 'tensorf' (its density is "
+                f"separate from its colour), got {self.method!r} on {self.backend!r}"
+            )
         if self.encoded_from and self.latent_background != "encoded":
             raise ValueError(
                 f"encoded_from needs latent_background 'encoded', got {self.latent_background!r}"
@@ -222,6 +248,8 @@ class GenerateConfig:
         data = dict(data)
         data.setdefault("backend", "ngp")  # run folders from before backends were hash-grid runs
         data.setdefault("latent_opacity_gain", 1.0)  # ... and from before the calibrated blend
+        data.setdefault("size_hold", False)  # ... and from before the size hold
+        data["hold"] = SizeHoldConfig(**data.get("hold", {}))
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
@@ -234,9 +262,14 @@ class GenerateConfig:
 
 def method_defaults(backend: str, method: str) -> dict:
     """The defaults of the ``GenerateConfig`` fields left None (``lr``, ``lambda_entropy``,
-    ``perp_neg``) for a run of ``method`` on ``backend``."""
+    ``perp_neg``, ``size_hold``, ``guidance_scale``) for a run of ``method`` on ``backend``."""
     optim = {**BASE_OPTIM, **METHOD_OPTIM.get((backend, method), {})}
-    return {**optim, "perp_neg": METHOD_PERP_NEG[method]}
+    return {
+        **optim,
+        "perp_neg": METHOD_PERP_NEG[method],
+        "size_hold": METHOD_SIZE_HOLD.get((backend, method), False),
+        "guidance_scale": METHOD_GUIDANCE[method],
+    }
 
 
 def resolve_backend(cfg, head: str) -> None:
@@ -374,6 +407,7 @@ class Trainer:
             self.background = torch.ones(3)
         else:
             self.background = methods.white_latent(prior)
+        self.size_hold = SizeHold(cfg.hold) if cfg.size_hold else None
         self.step = 0
         self.elapsed_s = 0.0  #: seconds spent in train_step, over every session of the run
 
@@ -494,6 +528,13 @@ class Trainer:
         self.grid.update(step, self.field.density, cfg.render.step_size, gen)
         self.step += 1
         self.schedule.observe(step, occupied=self.grid.occupied_fraction, total_steps=cfg.steps)
+        hold = {}
+        if (
+            self.size_hold is not None
+            and self.size_hold.held_at is None
+            and self.step % cfg.hold.every == 0
+        ):
+            hold["size_ratio"] = self.check_size()
         return {
             "step": self.step,
             "loss": float(loss.detach()),
@@ -506,7 +547,31 @@ class Trainer:
             "opacity": float(out.opacity.detach().mean()),
             "samples": out.n_samples,
             "occupied": self.grid.occupied_fraction,
+            **hold,
         }
+
+    def check_size(self) -> float:
+        """One check of the size hold (``warpnerf.size_hold``): the prior's target the first
+        time, then the render's area, and the hold once it reaches the target; returns the ratio
+        render / prior."""
+        if self.size_hold.target is None:
+            self.sample_size_target()
+        ratio = self.size_hold.update(render_area(self), self.step)
+        self._freeze_if_held()
+        return ratio
+
+    def sample_size_target(self) -> None:
+        """The size hold's target: the area of the prior's own samples of the prompt (seconds;
+        done at the first check, or earlier by whoever wants it out of the way)."""
+        cfg = self.config
+        self.size_hold.target = prior_area(
+            self.prior, cfg.prompt, cfg.hold.samples_per_view, cfg.hold.ddim_steps, cfg.seed
+        )
+
+    def _freeze_if_held(self) -> None:
+        if self.size_hold is not None and self.size_hold.held_at is not None:
+            for p in self.field.density_parameters():
+                p.requires_grad_(False)
 
     # ---------------------------------------------------------------- checkpoints
 
@@ -519,6 +584,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
             "schedule": self.schedule.to_config(),
+            "size_hold": None if self.size_hold is None else self.size_hold.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -529,6 +595,9 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.generator.set_state(state["generator"])
         self.schedule = sds.schedule_from_config(state["schedule"])
+        if self.size_hold is not None and state.get("size_hold") is not None:
+            self.size_hold.load_state_dict(state["size_hold"])
+            self._freeze_if_held()
 
     def save(self, path: Path) -> None:
         atomic_save(self.state_dict(), path)

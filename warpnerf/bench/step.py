@@ -129,6 +129,8 @@ def bench_step(
     trainer = Trainer(config, load_prior(config.prior))
     for _ in range(warmup):
         trainer.train_step()
+    if trainer.size_hold is not None and trainer.size_hold.target is None:
+        trainer.sample_size_target()  # once per run, seconds: untimed (its checks are timed)
     timers = _Timers()
     prior, grid, field = trainer.prior, trainer.grid, trainer.field
     patches = [

@@ -1,0 +1,195 @@
+"""Latent-NeRF's size hold (``warpnerf.size_hold``): its measurements against known areas, when
+it holds, and what a run does before and after (the unheld run exactly until then; a frozen
+density and a training appearance after; exact across a checkpoint)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from warpnerf import size_hold
+from warpnerf.cameras import Cameras
+from warpnerf.catalogue import VIEW_WORDS, load_catalogue, prompt_with_view
+from warpnerf.prior.interface import load_prior
+from warpnerf.size_hold import SizeHold, SizeHoldConfig
+from warpnerf.trainer import GenerateConfig, Trainer
+
+
+@pytest.fixture(scope="module")
+def prior():
+    return load_prior()
+
+
+def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays():
+    hold = SizeHold(SizeHoldConfig())
+    with pytest.raises(RuntimeError, match="target"):
+        hold.update(0.1, 25)
+    hold.target = 0.2
+    assert hold.update(0.3, 25) == pytest.approx(1.5) and hold.held_at is None  # not grown to it
+    assert hold.update(0.1, 25) == pytest.approx(0.5) and hold.held_at is None
+    assert hold.update(0.2, 50) == pytest.approx(1.0) and hold.held_at == 50
+    hold.update(0.1, 75)  # a smaller area later does not undo it
+    assert hold.held_at == 50 and hold.ratio == pytest.approx(0.5)
+    again = SizeHold(SizeHoldConfig())
+    again.load_state_dict(hold.state_dict())
+    assert again.state_dict() == hold.state_dict()
+    early = SizeHold(SizeHoldConfig(ratio=0.5))
+    early.target = 0.2
+    early.update(0.09, 25)
+    assert early.armed
+    assert early.held_at is None
+    early.update(0.1, 50)  # half the prior's area is enough at ratio 0.5
+    assert early.held_at == 50
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("every", 0),
+        ("samples_per_view", 0),
+        ("ddim_steps", 0),
+        ("samples_per_view", 300),
+        ("ratio", 0.0),
+    ],
+)
+def test_bad_hold_options_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        SizeHoldConfig(**{field: value})
+
+
+def test_the_check_cameras_are_one_fixed_draw_from_the_training_box():
+    a, b = size_hold.check_cameras(), size_hold.check_cameras()
+    assert len(a) == 8 and torch.equal(a.azimuth, b.azimuth)
+    assert bool(((a.distance >= 2.0) & (a.distance <= 2.6)).all())
+
+
+def test_image_areas_count_the_pixels_that_are_not_white():
+    rgb = torch.ones(2, 8, 8, 3)
+    rgb[0, :2, :4] = torch.tensor([0.2, 0.9, 0.9])  # 8 of 64 pixels, one channel far from white
+    rgb[1] = 0.9  # within the threshold everywhere: background
+    assert size_hold.image_areas(rgb).tolist() == [8 / 64, 0.0]
+
+
+def test_the_target_is_the_area_of_what_the_prior_draws():
+    """An oracle prior whose "<prompt>, <view> view" is one ground-truth render per view word:
+    every DDIM sample is that render, so the target is exactly the renders' mean area."""
+    from warpnerf.ops.sdf_scene import render_scene
+    from warpnerf.prior.oracle import OraclePrior
+
+    scene = load_catalogue().by_prompt("a red cube")
+    cams = Cameras([0.0, 90.0, 180.0, 30.0], [15.0, 15.0, 15.0, 70.0], 2.3, 45.0, resolution=32)
+    assert cams.view_words() == list(VIEW_WORDS)
+    rgb = render_scene(scene, cams, num_threads=1)[0].float().clamp(0, 1)
+    groups = {prompt_with_view("a red cube", v): [i] for i, v in enumerate(VIEW_WORDS)}
+    oracle = OraclePrior(rgb.permute(0, 3, 1, 2) * 2 - 1, groups)
+    target = size_hold.prior_area(oracle, "a red cube", 2, 20, seed=0)
+    areas = size_hold.image_areas(rgb)
+    assert target == pytest.approx(float(areas.mean()), abs=1e-6)
+    assert float(areas.min()) > 0.05 and float(areas.std()) > 0.0  # a cube in every view
+
+
+def _config(**overrides):
+    base = dict(prompt="a purple torus", method="latent-nerf", steps=6, seed=2)
+    hold = SizeHoldConfig(every=2, samples_per_view=1, ddim_steps=2)
+    return GenerateConfig(**{**base, "hold": hold, **overrides})
+
+
+def test_a_run_below_the_priors_size_is_the_unheld_run(prior):
+    free = Trainer(_config(size_hold=False), prior)
+    held = Trainer(_config(), prior)
+    held.size_hold.target = 1.0  # no render covers more than every pixel
+    for _ in range(6):
+        a, b = free.train_step(), held.train_step()
+        assert a["loss"] == b["loss"]
+    assert 0.0 < b["size_ratio"] < 1.0 and held.size_hold.held_at is None
+    for p, q in zip(free.field.parameters(), held.field.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_at_the_priors_size_the_density_freezes_and_the_colours_train_on(prior):
+    held = Trainer(_config(), prior)
+    held.size_hold.target = 1e-4  # the starting blob is bigger ...
+    held.size_hold.armed = True  # ... and has been smaller (as a grown object has)
+    first = [held.train_step() for _ in range(2)]
+    assert held.size_hold.held_at == 2 and "size_ratio" in first[1]
+    points = torch.rand(512, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    with torch.no_grad():
+        density = held.field.density(points)
+        _, colour = held.field(points)
+    records = [held.train_step() for _ in range(3)]
+    assert all("size_ratio" not in r for r in records)  # no checks after the hold
+    assert not any(p.requires_grad for p in held.field.density_parameters())
+    with torch.no_grad():
+        assert torch.equal(held.field.density(points), density)
+        assert not torch.allclose(held.field(points)[1], colour)
+
+
+def test_a_blob_that_starts_bigger_than_the_prior_is_not_held_until_it_has_been_smaller(prior):
+    trainer = Trainer(_config(), prior)
+    trainer.size_hold.target = 1e-4  # every check finds the render bigger
+    for _ in range(4):
+        trainer.train_step()
+    assert trainer.size_hold.ratio > 1.0 and trainer.size_hold.held_at is None
+    assert all(p.requires_grad for p in trainer.field.density_parameters())
+
+
+@pytest.mark.parametrize("hold_early", [False, True])
+def test_a_resumed_run_is_exact_before_and_after_the_hold(prior, tmp_path, hold_early):
+    def trainer():
+        t = Trainer(_config(), prior)
+        if hold_early:
+            t.size_hold.target = 1e-4  # holds at the first check, step 2
+            t.size_hold.armed = True
+        return t
+
+    whole = trainer()
+    records = [whole.train_step() for _ in range(6)]
+    assert whole.size_hold.target is not None  # sampled at the first check
+    assert [("size_ratio" in r) for r in records][:2] == [False, True]
+    assert (whole.size_hold.held_at == 2) == hold_early
+    cut = trainer()
+    for _ in range(3):
+        cut.train_step()
+    cut.save(tmp_path / "checkpoint.pt")
+    resumed = Trainer(_config(), prior)
+    resumed.load_state_dict(torch.load(tmp_path / "checkpoint.pt", weights_only=False))
+    assert resumed.size_hold.state_dict() == cut.size_hold.state_dict()
+    frozen = [not p.requires_grad for p in resumed.field.density_parameters()]
+    assert frozen == [hold_early] * 2
+    tail = [resumed.train_step() for _ in range(3)]
+    assert [r["loss"] for r in tail] == [r["loss"] for r in records[3:]]
+    assert resumed.size_hold.state_dict() == whole.size_hold.state_dict()
+
+
+def test_defaults_per_backend_and_method_old_run_folders_and_bad_values():
+    ln = GenerateConfig(prompt="a red cube", method="latent-nerf")
+    assert ln.size_hold is True and ln.hold == SizeHoldConfig() and ln.guidance_scale == 7.5
+    df = GenerateConfig(prompt="a red cube")
+    assert df.size_hold is False and df.guidance_scale == 10.0
+    ngp = GenerateConfig(prompt="a red cube", method="latent-nerf", backend="ngp")
+    assert ngp.size_hold is False
+    data = ln.to_dict()
+    assert data["hold"] == SizeHoldConfig().to_dict()
+    data.pop("size_hold")
+    data.pop("hold")
+    assert GenerateConfig.from_dict(data).size_hold is False  # runs from before the hold
+    with pytest.raises(ValueError, match="size_hold needs method 'latent-nerf' on backend"):
+        GenerateConfig(prompt="a red cube", method="latent-nerf", backend="ngp", size_hold=True)
+    with pytest.raises(ValueError, match="size_hold needs"):
+        GenerateConfig(prompt="a red cube", size_hold=True)
+    with pytest.raises(TypeError, match="size_hold must be a bool"):
+        GenerateConfig(prompt="a red cube", method="latent-nerf", size_hold=1)
+    with pytest.raises(TypeError, match="hold must be a SizeHoldConfig"):
+        GenerateConfig(prompt="a red cube", method="latent-nerf", hold={"every": 5})
+
+
+def test_the_command_line_turns_the_hold_off(tmp_path):
+    from warpnerf import cli
+
+    out = tmp_path / "run"
+    argv = ["generate", "a red cube", "--method", "latent-nerf", "--no-size-hold"]
+    assert cli.main([*argv, "--steps", "1", "--quiet", "--out", str(out)]) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["size_hold"] is False and config["guidance_scale"] == 7.5

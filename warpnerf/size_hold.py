@@ -1,0 +1,144 @@
+"""Latent-NeRF's size hold: the geometry stops growing when the object is as big as the
+prior draws it.
+
+Over the white image's latent a Latent-NeRF object keeps growing (the ratchet of
+``methods.encoded_background``): the torus ends a third too thick at the benchmark's cameras,
+the cylinder and the cube past their peaks. The encoded background stops the growth but
+costs the cone (0.733 against 0.849 over white, three seeds), and switching to it part-way
+makes the sphere collapse (0.958 -> 0.750). The prior knows the size at which to stop: its own
+samples of the prompt have it.
+
+- **Target** (``prior_area``, once per run, lazily at the first check): the mean
+  ``image_areas`` of ``samples_per_view`` DDIM samples of "<prompt>, <view> view" for each view
+  word, at the prior's recommended guidance, seeded by the run's seed (their own generator: the
+  run's randomness is untouched).
+- **The render's area** (``render_area``, every ``every`` steps until the hold, no gradient):
+  the latent render over the white latent at ``check_cameras`` (8 fixed cameras from the
+  training box), decoded by the VAE, so measured as the prior's samples are.
+- **The hold** (``SizeHold.update``): at the first check where the render's area has grown to
+  the target from below it, the field's density parameters stop training
+  (``TensoRFField.density_parameters``); the appearance, hence the colours, train on to the end.
+  "From below": the starting blob is bigger than a small object (the blue jay's is 1.14x the
+  prior's bird at step 25), and a hold there would keep the blob (IoU 0.559). A run that never
+  grows to the prior's size is the unheld run, step for step.
+
+The hold's state (target, step of the hold, last ratio) is in the trainer's checkpoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from warpnerf import _checks
+from warpnerf.cameras import Cameras, sample_training_cameras
+from warpnerf.catalogue import VIEW_WORDS, prompt_with_view
+
+#: Seed of the 8 check cameras' draw from the training box (fixed: every run checks the same).
+CHECK_SEED = 12345
+CHECK_CAMERAS = 8
+#: A pixel is object when some channel is this far below white (the prior gate's threshold,
+#: ``warpnerf.prior.classifier.AREA_THRESHOLD``).
+AREA_THRESHOLD = 0.15
+
+
+@dataclass(frozen=True)
+class SizeHoldConfig:
+    """When Latent-NeRF's size hold checks, and against what (module docstring)."""
+
+    every: int = 25
+    """Steps between checks until the hold (each renders and decodes 8 small images)."""
+    samples_per_view: int = 4
+    """DDIM samples of the prompt per view word for the target (16 in all, once per run)."""
+    ddim_steps: int = 30
+    """DDIM steps of those samples."""
+    ratio: float = 1.0
+    """Hold when the render's area reaches this fraction of the prior's (0.9 held the sphere
+    at step 100, IoU 0.862 against 0.952 at 1, and still never the cube)."""
+
+    def __post_init__(self) -> None:
+        _checks.check_int("every", self.every, low=1)
+        _checks.check_int("samples_per_view", self.samples_per_view, low=1, high=256)
+        _checks.check_int("ddim_steps", self.ddim_steps, low=1, high=1000)
+        _checks.check_float("ratio", self.ratio, positive=True, high=10.0)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def check_cameras() -> Cameras:
+    """The 8 check cameras: a fixed draw (``CHECK_SEED``) from the benchmark's training box."""
+    return sample_training_cameras(CHECK_CAMERAS, torch.Generator().manual_seed(CHECK_SEED))
+
+
+def image_areas(rgb: torch.Tensor) -> torch.Tensor:
+    """[N] fraction of each image's pixels (``rgb`` [N, H, W, 3] in [0, 1]) that are not
+    background white: some channel below ``1 - AREA_THRESHOLD``."""
+    return ((1.0 - rgb.float()).abs().amax(-1) > AREA_THRESHOLD).float().mean((1, 2))
+
+
+def prior_area(prior, prompt: str, samples_per_view: int, ddim_steps: int, seed: int) -> float:
+    """Mean ``image_areas`` of ``samples_per_view`` DDIM samples of ``"<prompt>, <view> view"``
+    for each view word (the prior's recommended guidance; ``seed`` seeds their noise)."""
+    from warpnerf.prior.sample import sample_prompts
+
+    texts = [prompt_with_view(prompt, v) for v in VIEW_WORDS for _ in range(samples_per_view)]
+    return float(image_areas(sample_prompts(prior, texts, seed=seed, steps=ddim_steps)).mean())
+
+
+def render_area(trainer) -> float:
+    """Mean ``image_areas`` of a Latent-NeRF trainer's render over its white latent at the
+    check cameras, decoded by the VAE (no gradient)."""
+    from warpnerf import methods
+
+    cfg = trainer.config
+    with torch.no_grad():
+        latents, _ = methods.latent_nerf_latents(
+            trainer.field,
+            trainer.grid,
+            check_cameras(),
+            trainer.prior,
+            background=trainer.background,
+            render=cfg.render,
+            opacity_gain=cfg.latent_opacity_gain,
+        )
+        return float(image_areas(trainer.prior.decode_latents(latents)).mean())
+
+
+class SizeHold:
+    """The hold of one run (module docstring): ``held_at`` is the step after which the density
+    is frozen (None before)."""
+
+    def __init__(self, config: SizeHoldConfig) -> None:
+        self.config = config
+        self.target: float | None = None  #: the prior's area, once measured
+        self.held_at: int | None = None
+        self.armed = False  #: a check has seen the render below the target
+        self.ratio: float | None = None  #: the last check's render area / target
+
+    def update(self, area: float, step: int) -> float:
+        """One check after ``step`` steps: hold if ``area`` has grown to ``config.ratio`` times
+        the target since a check that found it below; returns the ratio area / target."""
+        if self.target is None:
+            raise RuntimeError("SizeHold.update needs its target (prior_area) first")
+        self.ratio = area / max(self.target, 1e-6)
+        if self.ratio < self.config.ratio:
+            self.armed = True
+        elif self.armed and self.held_at is None:
+            self.held_at = step
+        return self.ratio
+
+    def state_dict(self) -> dict:
+        return {
+            "target": self.target,
+            "held_at": self.held_at,
+            "armed": self.armed,
+            "ratio": self.ratio,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.target = state["target"]
+        self.held_at = state["held_at"]
+        self.armed = state["armed"]
+        self.ratio = state["ratio"]
