@@ -193,3 +193,15 @@ def test_the_command_line_turns_the_hold_off(tmp_path):
     assert cli.main([*argv, "--steps", "1", "--quiet", "--out", str(out)]) == 0
     config = json.loads((out / "config.json").read_text())
     assert config["size_hold"] is False and config["guidance_scale"] == 7.5
+
+
+def test_a_run_folder_logs_every_check_and_summarises_the_hold(prior, tmp_path):
+    from warpnerf import run
+
+    config = _config(log_every=4, hold=SizeHoldConfig(every=3, samples_per_view=1, ddim_steps=2))
+    summary = run.generate(config, tmp_path / "run", progress=False, prior=prior, artifacts=False)
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in lines if "step" in r]
+    assert steps == [3, 4, 6] and "size_ratio" in lines[0] and "size_ratio" not in lines[1]
+    hold = summary["size_hold"]
+    assert hold["target"] > 0.0 and hold["ratio"] == pytest.approx(lines[-1]["size_ratio"])

@@ -140,8 +140,12 @@ def train(
             trainer.elapsed_s += times[-1]
             record["s_per_step"] = times[-1]
             bar.update(1)
-            if trainer.step % cfg.log_every == 0 or trainer.step == cfg.steps:
-                write(record)
+            if (
+                trainer.step % cfg.log_every == 0
+                or trainer.step == cfg.steps
+                or "size_ratio" in record
+            ):
+                write(record)  # every size-hold check too: the ratio's curve and the hold's step
                 shown = {k: f"{record[k]:.3g}" for k in postfix}
                 bar.set_postfix(**shown, s_step=f"{statistics.median(times[-20:]):.3f}")
             if hook is not None:
@@ -195,6 +199,7 @@ def generate(
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "parameters": trainer.field.num_parameters(),
         "torch_threads": torch.get_num_threads(),
+        "size_hold": None if trainer.size_hold is None else trainer.size_hold.state_dict(),
     }
     if artifacts:
         outputs.write_artifacts(trainer, out, progress=progress)
