@@ -129,8 +129,10 @@ def bench_step(
     trainer = Trainer(config, load_prior(config.prior))
     for _ in range(warmup):
         trainer.train_step()
-    if trainer.size_hold is not None and trainer.size_hold.target is None:
-        trainer.sample_size_target()  # once per run, seconds: untimed (its checks are timed)
+    if trainer.size_hold is not None:
+        # The hold's checks are timed as they come; its target (16 DDIM samples, seconds, once
+        # per run) is not a step's cost, so a stand-in that no render reaches replaces it.
+        trainer.size_hold.target = 1.0
     timers = _Timers()
     prior, grid, field = trainer.prior, trainer.grid, trainer.field
     patches = [
