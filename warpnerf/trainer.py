@@ -74,9 +74,10 @@ METHOD_PERP_NEG = {"dreamfusion": 1.0, "latent-nerf": 0.0}
 METHOD_GUIDANCE = {"dreamfusion": 10.0, "latent-nerf": 7.5}
 #: Whether the size hold (``warpnerf.size_hold``) is on, per (backend, method), when
 #: ``GenerateConfig.size_hold`` is not given: Latent-NeRF on TensoRF (the hold needs a density
-#: separate from the colour). At guidance 7.5, seed 0: the torus 0.856 against 0.801 unheld,
-#: the sphere 0.952 (held at step 350); the cylinder, cone and cube never reach the prior's
-#: size and run as without it (docs/results.md, section 10).
+#: separate from the colour). At guidance 7.5: the torus 0.823 in the README table (held at
+#: step 500; 0.856 in the prototype, 0.801 unheld) and 0.817 over seeds 0-2 (0.755 with session
+#: 8's defaults), the sphere 0.962 (held at 575); the cylinder, cone and cube never reach the
+#: prior's size and run as without it (docs/results.md, section 10).
 METHOD_SIZE_HOLD = {("tensorf", "latent-nerf"): True}
 
 
