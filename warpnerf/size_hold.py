@@ -34,13 +34,11 @@ import torch
 from warpnerf import _checks
 from warpnerf.cameras import Cameras, sample_training_cameras
 from warpnerf.catalogue import VIEW_WORDS, prompt_with_view
+from warpnerf.prior.classifier import image_areas  # the prior gate's area, per image
 
 #: Seed of the 8 check cameras' draw from the training box (fixed: every run checks the same).
 CHECK_SEED = 12345
 CHECK_CAMERAS = 8
-#: A pixel is object when some channel is this far below white (the prior gate's threshold,
-#: ``warpnerf.prior.classifier.AREA_THRESHOLD``).
-AREA_THRESHOLD = 0.15
 
 
 @dataclass(frozen=True)
@@ -70,12 +68,6 @@ class SizeHoldConfig:
 def check_cameras() -> Cameras:
     """The 8 check cameras: a fixed draw (``CHECK_SEED``) from the benchmark's training box."""
     return sample_training_cameras(CHECK_CAMERAS, torch.Generator().manual_seed(CHECK_SEED))
-
-
-def image_areas(rgb: torch.Tensor) -> torch.Tensor:
-    """[N] fraction of each image's pixels (``rgb`` [N, H, W, 3] in [0, 1]) that are not
-    background white: some channel below ``1 - AREA_THRESHOLD``."""
-    return ((1.0 - rgb.float()).abs().amax(-1) > AREA_THRESHOLD).float().mean((1, 2))
 
 
 def prior_area(prior, prompt: str, samples_per_view: int, ddim_steps: int, seed: int) -> float:

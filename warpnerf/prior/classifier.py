@@ -229,10 +229,20 @@ def evaluate_renders(model: SceneViewClassifier, data: LabelledRenders, margin: 
 AREA_THRESHOLD = 0.15
 
 
-def object_area(rgb: torch.Tensor) -> float:
-    """Mean fraction of pixels of ``rgb`` [N, H, W, 3] (in [0, 1]) that are not background
+def object_mask(rgb: torch.Tensor) -> torch.Tensor:
+    """[N, H, W] bool: the pixels of ``rgb`` [N, H, W, 3] (in [0, 1]) that are not background
     white (some channel below ``1 - AREA_THRESHOLD``)."""
-    return float(((1.0 - rgb.float()).abs().amax(-1) > AREA_THRESHOLD).float().mean())
+    return (1.0 - rgb.float()).abs().amax(-1) > AREA_THRESHOLD
+
+
+def object_area(rgb: torch.Tensor) -> float:
+    """Mean fraction of pixels of ``rgb`` [N, H, W, 3] that are not background white."""
+    return float(object_mask(rgb).float().mean())
+
+
+def image_areas(rgb: torch.Tensor) -> torch.Tensor:
+    """[N] ``object_area`` of each image of ``rgb`` [N, H, W, 3] on its own."""
+    return object_mask(rgb).float().mean((1, 2))
 
 
 def ground_truth_area(scene, view: str, n: int = 32, seed: int = CLASSIFIER_SEED + 2) -> float:
