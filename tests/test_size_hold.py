@@ -42,6 +42,14 @@ def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays()
     assert early.held_at is None
     early.update(0.1, 50)  # half the prior's area is enough at ratio 0.5
     assert early.held_at == 50
+    late = SizeHold(SizeHoldConfig(warmup=100))
+    late.target = 0.2
+    late.update(0.1, 25)  # a check in the warm-up still arms the hold ...
+    assert late.armed
+    late.update(0.3, 75)  # ... but does not hold
+    assert late.held_at is None and late.ratio == pytest.approx(1.5)
+    late.update(0.25, 100)  # the first check at the warm-up's end does
+    assert late.held_at == 100
 
 
 @pytest.mark.parametrize(
@@ -52,6 +60,7 @@ def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays()
         ("ddim_steps", 0),
         ("samples_per_view", 300),
         ("ratio", 0.0),
+        ("warmup", -1),
     ],
 )
 def test_bad_hold_options_name_the_field(field, value):
@@ -92,7 +101,7 @@ def test_the_target_is_the_area_of_what_the_prior_draws():
 
 def _config(**overrides):
     base = dict(prompt="a purple torus", method="latent-nerf", steps=6, seed=2)
-    hold = SizeHoldConfig(every=2, samples_per_view=1, ddim_steps=2)
+    hold = SizeHoldConfig(every=2, samples_per_view=1, ddim_steps=2, warmup=0)
     return GenerateConfig(**{**base, "hold": hold, **overrides})
 
 
@@ -124,6 +133,18 @@ def test_at_the_priors_size_the_density_freezes_and_the_colours_train_on(prior):
     with torch.no_grad():
         assert torch.equal(held.field.density(points), density)
         assert not torch.allclose(held.field(points)[1], colour)
+
+
+def test_no_hold_before_the_warmup_ends(prior):
+    held = Trainer(
+        _config(hold=SizeHoldConfig(every=2, samples_per_view=1, ddim_steps=2, warmup=4)), prior
+    )
+    held.size_hold.target = 1e-4  # every check finds the render bigger ...
+    held.size_hold.armed = True  # ... after one that found it smaller
+    records = [held.train_step() for _ in range(4)]
+    assert ["size_ratio" in r for r in records] == [False, True, False, True]
+    assert held.size_hold.held_at == 4  # not 2, where the warm-up had not ended
+    assert not any(p.requires_grad for p in held.field.density_parameters())
 
 
 def test_a_blob_that_starts_bigger_than_the_prior_is_not_held_until_it_has_been_smaller(prior):
@@ -175,6 +196,9 @@ def test_defaults_per_backend_and_method_old_run_folders_and_bad_values():
     data.pop("size_hold")
     data.pop("hold")
     assert GenerateConfig.from_dict(data).size_hold is False  # runs from before the hold
+    data = ln.to_dict()
+    data["hold"].pop("warmup")
+    assert GenerateConfig.from_dict(data).hold.warmup == 0  # session 9's holds had none
     with pytest.raises(ValueError, match="size_hold needs method 'latent-nerf' on backend"):
         GenerateConfig(prompt="a red cube", method="latent-nerf", backend="ngp", size_hold=True)
     with pytest.raises(ValueError, match="size_hold needs"):

@@ -15,12 +15,14 @@ samples of the prompt have it.
 - **The render's area** (``render_area``, every ``every`` steps until the hold, no gradient):
   the latent render over the white latent at ``check_cameras`` (8 fixed cameras from the
   training box), decoded by the VAE, so measured as the prior's samples are.
-- **The hold** (``SizeHold.update``): at the first check where the render's area has grown to
-  the target from below it, the field's density parameters stop training
-  (``TensoRFField.density_parameters``); the appearance, hence the colours, train on to the end.
-  "From below": the starting blob is bigger than a small object (the blue jay's is 1.14x the
-  prior's bird at step 25), and a hold there would keep the blob (IoU 0.559). A run that never
-  grows to the prior's size is the unheld run, step for step.
+- **The hold** (``SizeHold.update``): at the first check from step ``warmup`` (200) on where
+  the render's area has grown to ``ratio`` (0.9) of the target from below it, the field's
+  density parameters stop training (``TensoRFField.density_parameters``); the appearance, hence
+  the colours, train on to the end. "From below": the starting blob is bigger than a small
+  object (the blue jay's is 1.14x the prior's bird at step 25), and a hold there would keep the
+  blob (IoU 0.559). "From step 200": the young blob of a small object passes the prior's area
+  before it has a shape (the frog's at step 100). A run that never grows to that size is the
+  unheld run, step for step.
 
 The hold's state (target, step of the hold, last ratio) is in the trainer's checkpoint.
 """
@@ -51,15 +53,20 @@ class SizeHoldConfig:
     """DDIM samples of the prompt per view word for the target (16 in all, once per run)."""
     ddim_steps: int = 30
     """DDIM steps of those samples."""
-    ratio: float = 1.0
-    """Hold when the render's area reaches this fraction of the prior's (0.9 held the sphere
-    at step 100, IoU 0.862 against 0.952 at 1, and still never the cube)."""
+    ratio: float = 0.9
+    """Hold when the render's area reaches this fraction of the prior's. At 1 the torus held
+    after its IoU's peak, at steps 300-600 (0.817 over three seeds, 0.834 at 0.9)."""
+    warmup: int = 200
+    """No hold before this step (the checks still run, and still arm it). The young blob's
+    area passes the prior's before it has a shape: without it the frog held at step 100
+    (0.720, 0.769 at 200), and at 0.9 the sphere at 100 (0.862, 0.940 at 200)."""
 
     def __post_init__(self) -> None:
         _checks.check_int("every", self.every, low=1)
         _checks.check_int("samples_per_view", self.samples_per_view, low=1, high=256)
         _checks.check_int("ddim_steps", self.ddim_steps, low=1, high=1000)
         _checks.check_float("ratio", self.ratio, positive=True, high=10.0)
+        _checks.check_int("warmup", self.warmup, low=0)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -111,13 +118,14 @@ class SizeHold:
 
     def update(self, area: float, step: int) -> float:
         """One check after ``step`` steps: hold if ``area`` has grown to ``config.ratio`` times
-        the target since a check that found it below; returns the ratio area / target."""
+        the target since a check that found it below, and ``step`` is past ``config.warmup``;
+        returns the ratio area / target."""
         if self.target is None:
             raise RuntimeError("SizeHold.update needs its target (prior_area) first")
         self.ratio = area / max(self.target, 1e-6)
         if self.ratio < self.config.ratio:
             self.armed = True
-        elif self.armed and self.held_at is None:
+        elif self.armed and self.held_at is None and step >= self.config.warmup:
             self.held_at = step
         return self.ratio
 

@@ -74,10 +74,11 @@ METHOD_PERP_NEG = {"dreamfusion": 1.0, "latent-nerf": 0.0}
 METHOD_GUIDANCE = {"dreamfusion": 10.0, "latent-nerf": 7.5}
 #: Whether the size hold (``warpnerf.size_hold``) is on, per (backend, method), when
 #: ``GenerateConfig.size_hold`` is not given: Latent-NeRF on TensoRF (the hold needs a density
-#: separate from the colour). At guidance 7.5: the torus 0.823 in the README table (held at
-#: step 500; 0.856 in the prototype, 0.801 unheld) and 0.817 over seeds 0-2 (0.755 with session
-#: 8's defaults), the sphere 0.962 (held at 575); the cylinder, cone and cube never reach the
-#: prior's size and run as without it (docs/results.md, section 10).
+#: separate from the colour). At guidance 7.5, holding at 0.9 of the prior's area from step 200
+#: on, over seeds 0 / 1 / 2: the torus 0.851 / 0.817 / 0.834 (0.823 / 0.849 / 0.779 holding at 1
+#: from step 25; 0.801 unheld at seed 0), the cylinder 0.897 / 0.882 / 0.826 (0.858 / 0.854 /
+#: 0.826), the sphere 0.940 / 0.936 / 0.931 (0.962 / 0.944 / 0.924), the frog 0.769 (0.720);
+#: the cone never reaches that size (docs/results.md, section 11).
 METHOD_SIZE_HOLD = {("tensorf", "latent-nerf"): True}
 
 
@@ -250,7 +251,8 @@ class GenerateConfig:
         data.setdefault("backend", "ngp")  # run folders from before backends were hash-grid runs
         data.setdefault("latent_opacity_gain", 1.0)  # ... and from before the calibrated blend
         data.setdefault("size_hold", False)  # ... and from before the size hold
-        data["hold"] = SizeHoldConfig(**data.get("hold", {}))
+        # ... and from before the hold's warm-up (session 9's holds could come at any check)
+        data["hold"] = SizeHoldConfig(**{"warmup": 0, **data.get("hold", {})})
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
