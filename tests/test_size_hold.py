@@ -23,7 +23,7 @@ def prior():
 
 
 def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays():
-    hold = SizeHold(SizeHoldConfig())
+    hold = SizeHold(SizeHoldConfig(ratio=1.0, warmup=0))
     with pytest.raises(RuntimeError, match="target"):
         hold.update(0.1, 25)
     hold.target = 0.2
@@ -32,17 +32,17 @@ def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays()
     assert hold.update(0.2, 50) == pytest.approx(1.0) and hold.held_at == 50
     hold.update(0.1, 75)  # a smaller area later does not undo it
     assert hold.held_at == 50 and hold.ratio == pytest.approx(0.5)
-    again = SizeHold(SizeHoldConfig())
+    again = SizeHold(SizeHoldConfig(ratio=1.0, warmup=0))
     again.load_state_dict(hold.state_dict())
     assert again.state_dict() == hold.state_dict()
-    early = SizeHold(SizeHoldConfig(ratio=0.5))
+    early = SizeHold(SizeHoldConfig(ratio=0.5, warmup=0))
     early.target = 0.2
     early.update(0.09, 25)
     assert early.armed
     assert early.held_at is None
     early.update(0.1, 50)  # half the prior's area is enough at ratio 0.5
     assert early.held_at == 50
-    late = SizeHold(SizeHoldConfig(warmup=100))
+    late = SizeHold(SizeHoldConfig(ratio=1.0, warmup=100))
     late.target = 0.2
     late.update(0.1, 25)  # a check in the warm-up still arms the hold ...
     assert late.armed
@@ -50,6 +50,15 @@ def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays()
     assert late.held_at is None and late.ratio == pytest.approx(1.5)
     late.update(0.25, 100)  # the first check at the warm-up's end does
     assert late.held_at == 100
+    default = SizeHold(SizeHoldConfig())  # 0.9 of the prior's area, from step 200
+    default.target = 0.2
+    default.update(0.1, 25)
+    default.update(0.185, 175)
+    assert default.held_at is None
+    default.update(0.175, 200)  # 0.875: not yet
+    assert default.held_at is None
+    default.update(0.185, 225)  # 0.925
+    assert default.held_at == 225
 
 
 @pytest.mark.parametrize(
