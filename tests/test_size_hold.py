@@ -195,7 +195,7 @@ def test_a_resumed_run_is_exact_before_and_after_the_hold(prior, tmp_path, hold_
 
 def test_defaults_per_backend_and_method_old_run_folders_and_bad_values():
     ln = GenerateConfig(prompt="a red cube", method="latent-nerf")
-    assert ln.size_hold is True and ln.hold == SizeHoldConfig() and ln.guidance_scale == 7.5
+    assert ln.size_hold is True and ln.hold == SizeHoldConfig() and ln.guidance_scale == 5.0
     df = GenerateConfig(prompt="a red cube")
     assert df.size_hold is False and df.guidance_scale == 10.0
     ngp = GenerateConfig(prompt="a red cube", method="latent-nerf", backend="ngp")
@@ -225,7 +225,7 @@ def test_the_command_line_turns_the_hold_off(tmp_path):
     argv = ["generate", "a red cube", "--method", "latent-nerf", "--no-size-hold"]
     assert cli.main([*argv, "--steps", "1", "--quiet", "--out", str(out)]) == 0
     config = json.loads((out / "config.json").read_text())
-    assert config["size_hold"] is False and config["guidance_scale"] == 7.5
+    assert config["size_hold"] is False and config["guidance_scale"] == 5.0
 
 
 def test_a_run_folder_logs_every_check_and_summarises_the_hold(prior, tmp_path):

@@ -42,7 +42,7 @@ def add_parsers(commands) -> None:
         "--guidance",
         type=float,
         help="classifier-free guidance scale of SDS "
-        "(default 10 for DreamFusion, 7.5 for Latent-NeRF)",
+        "(default 10 for DreamFusion, 5 for Latent-NeRF)",
     )
     gen.add_argument(
         "--lr",

@@ -34,7 +34,7 @@ sampling: DreamFusion (Imagen) used 100, as do its Stable Diffusion ports (stabl
 threestudio) by default, against SD's usual 7.5 for sampling. The embedded prior recommends
 ``prior.guidance_scale`` (7.5, from its ``warpnerf_prior.json``: the scale its DDIM samples were
 checked at); the oracle prior's is 1 (its conditional is exact). The trainer's defaults are 10
-for DreamFusion and 7.5 for Latent-NeRF (``trainer.METHOD_GUIDANCE``).
+for DreamFusion and 5 for Latent-NeRF (``trainer.METHOD_GUIDANCE``; measured per method).
 
 View-negative guidance (``PerpNeg``, Perp-Neg: Armandpour et al. 2023): a camera with a
 negative prompt (DreamFusion's back views take "<prompt>, front view", its front views "back

@@ -70,15 +70,18 @@ METHOD_PERP_NEG = {"dreamfusion": 1.0, "latent-nerf": 0.0}
 #: Guidance scale per method (``GenerateConfig.guidance_scale`` when not given; the probe: 10
 #: beat 30). Latent-NeRF's objects grow less at lower guidance: over white at seed 0, the torus
 #: 0.758 / 0.801 / 0.834 and the cylinder 0.833 / 0.858 / 0.866 at 10 / 7.5 / 5, the cone 0.859 /
-#: 0.855 / 0.843 (docs/results.md, section 10).
-METHOD_GUIDANCE = {"dreamfusion": 10.0, "latent-nerf": 7.5}
+#: 0.855 / 0.843 (docs/results.md, section 10). With the size hold at 0.9 from step 200, 5 beat
+#: 7.5 on every primitive's mean over seeds 0-2: cube 0.887 / 0.872, sphere 0.939 / 0.936,
+#: cylinder 0.875 / 0.868, cone 0.840 / 0.839, torus 0.853 / 0.834 (section 11).
+METHOD_GUIDANCE = {"dreamfusion": 10.0, "latent-nerf": 5.0}
 #: Whether the size hold (``warpnerf.size_hold``) is on, per (backend, method), when
 #: ``GenerateConfig.size_hold`` is not given: Latent-NeRF on TensoRF (the hold needs a density
 #: separate from the colour). At guidance 7.5, holding at 0.9 of the prior's area from step 200
 #: on, over seeds 0 / 1 / 2: the torus 0.851 / 0.817 / 0.834 (0.823 / 0.849 / 0.779 holding at 1
 #: from step 25; 0.801 unheld at seed 0), the cylinder 0.897 / 0.882 / 0.826 (0.858 / 0.854 /
 #: 0.826), the sphere 0.940 / 0.936 / 0.931 (0.962 / 0.944 / 0.924), the frog 0.769 (0.720);
-#: the cone never reaches that size (docs/results.md, section 11).
+#: the cone never reaches that size. At guidance 5 (the default since): the torus 0.874 /
+#: 0.841 / 0.843 (docs/results.md, section 11).
 METHOD_SIZE_HOLD = {("tensorf", "latent-nerf"): True}
 
 
