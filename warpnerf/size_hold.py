@@ -55,7 +55,7 @@ class SizeHoldConfig:
     """DDIM steps of those samples."""
     ratio: float = 0.9
     """Hold when the render's area reaches this fraction of the prior's. At 1 the torus held
-    after its IoU's peak, at steps 300-600 (0.817 over three seeds, 0.834 at 0.9)."""
+    after its IoU's peak, at steps 300-600 (0.817 over three seeds; 0.834 at 0.9 from step 200)."""
     warmup: int = 200
     """No hold before this step (the checks still run, and still arm it). The young blob's
     area passes the prior's before it has a shape: without it the frog held at step 100
@@ -118,7 +118,7 @@ class SizeHold:
 
     def update(self, area: float, step: int) -> float:
         """One check after ``step`` steps: hold if ``area`` has grown to ``config.ratio`` times
-        the target since a check that found it below, and ``step`` is past ``config.warmup``;
+        the target since a check that found it below, and ``step`` is at least ``config.warmup``;
         returns the ratio area / target."""
         if self.target is None:
             raise RuntimeError("SizeHold.update needs its target (prior_area) first")
