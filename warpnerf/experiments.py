@@ -297,7 +297,7 @@ def execute_run(spec: dict, folder: str, threads: int = 1, shared_process: bool 
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
         "rss_shared": shared_process,
         "torch_threads": torch.get_num_threads(),
-        "size_hold": None if trainer.size_hold is None else trainer.size_hold.state_dict(),
+        "size_hold": trainer.size_hold_state(),
         "curve": curve,
     }
     from warpnerf.trainer import atomic_write_text

@@ -199,7 +199,7 @@ def generate(
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "parameters": trainer.field.num_parameters(),
         "torch_threads": torch.get_num_threads(),
-        "size_hold": None if trainer.size_hold is None else trainer.size_hold.state_dict(),
+        "size_hold": trainer.size_hold_state(),
     }
     if artifacts:
         outputs.write_artifacts(trainer, out, progress=progress)

@@ -574,6 +574,11 @@ class Trainer:
             self.prior, cfg.prompt, cfg.hold.samples_per_view, cfg.hold.ddim_steps, cfg.seed
         )
 
+    def size_hold_state(self) -> dict | None:
+        """The size hold's state (``SizeHold.state_dict``), None for a run without it: what the
+        checkpoint, the run's summary and an experiment's result record."""
+        return None if self.size_hold is None else self.size_hold.state_dict()
+
     def _freeze_if_held(self) -> None:
         if self.size_hold is not None and self.size_hold.held_at is not None:
             for p in self.field.density_parameters():
@@ -590,7 +595,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
             "schedule": self.schedule.to_config(),
-            "size_hold": None if self.size_hold is None else self.size_hold.state_dict(),
+            "size_hold": self.size_hold_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
