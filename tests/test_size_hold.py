@@ -50,14 +50,14 @@ def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays()
     assert late.held_at is None and late.ratio == pytest.approx(1.5)
     late.update(0.25, 100)  # the first check at the warm-up's end does
     assert late.held_at == 100
-    default = SizeHold(SizeHoldConfig())  # 0.9 of the prior's area, from step 200
+    default = SizeHold(SizeHoldConfig())  # 0.96 of the prior's area, from step 200
     default.target = 0.2
     default.update(0.1, 25)
-    default.update(0.185, 175)
+    default.update(0.197, 175)
     assert default.held_at is None
-    default.update(0.175, 200)  # 0.875: not yet
+    default.update(0.19, 200)  # 0.95: not yet
     assert default.held_at is None
-    default.update(0.185, 225)  # 0.925
+    default.update(0.194, 225)  # 0.97
     assert default.held_at == 225
 
 
@@ -70,6 +70,8 @@ def test_the_hold_happens_at_the_first_check_that_reaches_the_target_and_stays()
         ("samples_per_view", 300),
         ("ratio", 0.0),
         ("warmup", -1),
+        ("guidance", -1.0),
+        ("guidance", 1000.0),
     ],
 )
 def test_bad_hold_options_name_the_field(field, value):
@@ -106,6 +108,39 @@ def test_the_target_is_the_area_of_what_the_prior_draws():
     areas = size_hold.image_areas(rgb)
     assert target == pytest.approx(float(areas.mean()), abs=1e-6)
     assert float(areas.min()) > 0.05 and float(areas.std()) > 0.0  # a cube in every view
+
+
+def test_the_target_samples_at_the_configured_guidance(prior, monkeypatch):
+    """The trainer's target is ``prior_area`` at ``hold.guidance`` (1 by default; None, as run
+    folders from before it ran, is the prior's recommended scale)."""
+    from warpnerf.prior import sample
+
+    seen = []
+
+    def fake(prior, texts, seed=0, guidance=None, steps=50, batch_size=16):
+        seen.append((len(texts), seed, guidance, steps))
+        return torch.ones(len(texts), 8, 8, 3)
+
+    monkeypatch.setattr(sample, "sample_prompts", fake)
+    for guidance in (1.0, None, 3.0):
+        hold = SizeHoldConfig(samples_per_view=2, ddim_steps=3, guidance=guidance)
+        Trainer(_config(hold=hold), prior).sample_size_target()
+    assert seen == [(8, 2, 1.0, 3), (8, 2, None, 3), (8, 2, 3.0, 3)]
+    assert SizeHoldConfig().guidance == 1.0
+
+
+def test_the_unguided_target_is_the_ground_truths_size_and_guidance_inflates_it(prior):
+    """Measured on the embedded prior (docs/results.md, section 12): the cube's samples at
+    guidance 1 have the area of the ground truth's renders from the training box; at the
+    prior's recommended 7.5 they are a quarter bigger (1.26x)."""
+    from warpnerf.prior.classifier import ground_truth_area
+
+    scene = load_catalogue().by_prompt("a red cube")
+    truth = sum(ground_truth_area(scene, v) for v in VIEW_WORDS) / len(VIEW_WORDS)
+    plain = size_hold.prior_area(prior, "a red cube", 8, 30, seed=0, guidance=1.0)
+    guided = size_hold.prior_area(prior, "a red cube", 4, 30, seed=0)
+    assert abs(plain / truth - 1.0) < 0.1
+    assert guided / truth > 1.15
 
 
 def _config(**overrides):
@@ -208,6 +243,11 @@ def test_defaults_per_backend_and_method_old_run_folders_and_bad_values():
     data = ln.to_dict()
     data["hold"].pop("warmup")
     assert GenerateConfig.from_dict(data).hold.warmup == 0  # session 9's holds had none
+    data = ln.to_dict()
+    data["hold"].pop("guidance")
+    old = GenerateConfig.from_dict(data).hold  # sessions 9 and 10: the prior's own guidance
+    assert old.guidance is None and old.warmup == 200
+    assert ln.steps == 1200
     with pytest.raises(ValueError, match="size_hold needs method 'latent-nerf' on backend"):
         GenerateConfig(prompt="a red cube", method="latent-nerf", backend="ngp", size_hold=True)
     with pytest.raises(ValueError, match="size_hold needs"):

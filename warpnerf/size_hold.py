@@ -9,14 +9,17 @@ makes the sphere collapse (0.958 -> 0.750). The prior knows the size at which to
 samples of the prompt have it.
 
 - **Target** (``prior_area``, once per run, lazily at the first check): the mean
-  ``image_areas`` of ``samples_per_view`` DDIM samples of "<prompt>, <view> view" for each view
-  word, at the prior's recommended guidance, seeded by the run's seed (their own generator: the
-  run's randomness is untouched).
+  ``image_areas`` of ``samples_per_view`` (8) DDIM samples of "<prompt>, <view> view" for each
+  view word, seeded by the run's seed (their own generator: the run's randomness is untouched),
+  at ``guidance`` 1: the conditional alone, whose objects have the ground truth's size.
+  Classifier-free guidance draws them bigger (the cube 1.26x the ground truth's area at the
+  prior's 7.5, the cone 1.14x, the castle 1.29x), and against that target the cube never held
+  and grew past its peak.
 - **The render's area** (``render_area``, every ``every`` steps until the hold, no gradient):
   the latent render over the white latent at ``check_cameras`` (8 fixed cameras from the
   training box), decoded by the VAE, so measured as the prior's samples are.
 - **The hold** (``SizeHold.update``): at the first check from step ``warmup`` (200) on where
-  the render's area has grown to ``ratio`` (0.9) of the target from below it, the field's
+  the render's area has grown to ``ratio`` (0.96) of the target from below it, the field's
   density parameters stop training (``TensoRFField.density_parameters``); the appearance, hence
   the colours, train on to the end. "From below": the starting blob is bigger than a small
   object (the blue jay's is 1.14x the prior's bird at step 25), and a hold there would keep the
@@ -49,13 +52,20 @@ class SizeHoldConfig:
 
     every: int = 25
     """Steps between checks until the hold (each renders and decodes 8 small images)."""
-    samples_per_view: int = 4
-    """DDIM samples of the prompt per view word for the target (16 in all, once per run)."""
+    samples_per_view: int = 8
+    """DDIM samples of the prompt per view word for the target (32 in all, once per run)."""
     ddim_steps: int = 30
     """DDIM steps of those samples."""
-    ratio: float = 0.9
-    """Hold when the render's area reaches this fraction of the prior's. At 1 the torus held
-    after its IoU's peak, at steps 300-600 (0.817 over three seeds; 0.834 at 0.9 from step 200)."""
+    guidance: float | None = 1.0
+    """Classifier-free guidance of those samples; None: the prior's recommended scale (7.5 for
+    the embedded prior; session 9's and 10's target). Guidance inflates what the prior draws:
+    the cube's samples have 1.26x the ground truth's area at 7.5, 1.22x at 5, 1.11x at 2 and
+    1.01x at 1 (the conditional alone), the cone's 1.14x at 7.5 (docs/results.md, section 12)."""
+    ratio: float = 0.96
+    """Hold when the render's area reaches this fraction of the prior's. Against the unguided
+    target, 0.95-0.98 held every primitive near its IoU's peak in 1200-step runs over three
+    seeds, 0.93 held the cone before its tip and 1.0 the cylinder after its peak (docs/results.md,
+    section 12). Against session 10's guided target it was 0.9."""
     warmup: int = 200
     """No hold before this step (the checks still run, and still arm it). The young blob's
     area passes the prior's before it has a shape: without it the frog held at step 100
@@ -66,6 +76,8 @@ class SizeHoldConfig:
         _checks.check_int("samples_per_view", self.samples_per_view, low=1, high=256)
         _checks.check_int("ddim_steps", self.ddim_steps, low=1, high=1000)
         _checks.check_float("ratio", self.ratio, positive=True, high=10.0)
+        if self.guidance is not None:
+            _checks.check_float("guidance", self.guidance, low=0.0, high=100.0)
         _checks.check_int("warmup", self.warmup, low=0)
 
     def to_dict(self) -> dict:
@@ -77,13 +89,22 @@ def check_cameras() -> Cameras:
     return sample_training_cameras(CHECK_CAMERAS, torch.Generator().manual_seed(CHECK_SEED))
 
 
-def prior_area(prior, prompt: str, samples_per_view: int, ddim_steps: int, seed: int) -> float:
+def prior_area(
+    prior,
+    prompt: str,
+    samples_per_view: int,
+    ddim_steps: int,
+    seed: int,
+    guidance: float | None = None,
+) -> float:
     """Mean ``image_areas`` of ``samples_per_view`` DDIM samples of ``"<prompt>, <view> view"``
-    for each view word (the prior's recommended guidance; ``seed`` seeds their noise)."""
+    for each view word (at ``guidance``, None: the prior's recommended; ``seed`` seeds their
+    noise)."""
     from warpnerf.prior.sample import sample_prompts
 
     texts = [prompt_with_view(prompt, v) for v in VIEW_WORDS for _ in range(samples_per_view)]
-    return float(image_areas(sample_prompts(prior, texts, seed=seed, steps=ddim_steps)).mean())
+    samples = sample_prompts(prior, texts, seed=seed, guidance=guidance, steps=ddim_steps)
+    return float(image_areas(samples).mean())
 
 
 def render_area(trainer) -> float:

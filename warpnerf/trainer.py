@@ -37,9 +37,12 @@ from warpnerf.size_hold import SizeHold, SizeHoldConfig, prior_area, render_area
 #: Steps per method when not given. Latent-NeRF's objects keep growing over a run (docs/results.md,
 #: section 6): the cube and cylinder peak at 150-250 steps, the cone and castle need 800. Over the
 #: ten prompts 800 steps gave mean IoU 0.803 with every prompt >= 0.7, against 0.788 at 400 (castle
-#: 0.651), at the price of the cube (0.776 against 0.881). DreamFusion's banana, measured along one
-#: run, went 0.685 at 800 steps, 0.717 at 1200 and 0.709 at 1600: 1200.
-DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 800}
+#: 0.651), at the price of the cube (0.776 against 0.881). Since the size hold stops the growth
+#: (``warpnerf.size_hold``), the cone's tip wants 1200: 0.894 / 0.894 / 0.901 over seeds 0-2 at
+#: step 1200 against 0.838 / 0.870 / 0.857 at 800, unheld (docs/results.md, section 12).
+#: DreamFusion's banana, measured along one run, went 0.685 at 800 steps, 0.717 at 1200 and 0.709
+#: at 1600: 1200.
+DEFAULT_STEPS = {"dreamfusion": 1200, "latent-nerf": 1200}
 
 #: The NeRF representations (``GenerateConfig.backend``): hash grid + occupancy grid (Instant-NGP),
 #: hash grid + proposal sampling (Nerfacto), vector-matrix factors + occupancy grid (TensoRF).
@@ -81,7 +84,8 @@ METHOD_GUIDANCE = {"dreamfusion": 10.0, "latent-nerf": 5.0}
 #: from step 25; 0.801 unheld at seed 0), the cylinder 0.897 / 0.882 / 0.826 (0.858 / 0.854 /
 #: 0.826), the sphere 0.940 / 0.936 / 0.931 (0.962 / 0.944 / 0.924), the frog 0.769 (0.720);
 #: the cone never reaches that size. At guidance 5 (the default since): the torus 0.874 /
-#: 0.841 / 0.843 (docs/results.md, section 11).
+#: 0.841 / 0.843 (docs/results.md, section 11). Against the unguided target at 0.96, in 1200-step
+#: runs, the cube holds too: 0.912 at seed 0, held at step 475 (section 12).
 METHOD_SIZE_HOLD = {("tensorf", "latent-nerf"): True}
 
 
@@ -254,8 +258,9 @@ class GenerateConfig:
         data.setdefault("backend", "ngp")  # run folders from before backends were hash-grid runs
         data.setdefault("latent_opacity_gain", 1.0)  # ... and from before the calibrated blend
         data.setdefault("size_hold", False)  # ... and from before the size hold
-        # ... and from before the hold's warm-up (session 9's holds could come at any check)
-        data["hold"] = SizeHoldConfig(**{"warmup": 0, **data.get("hold", {})})
+        # ... and from before the hold's warm-up (session 9's holds could come at any check) and
+        # its guidance (sessions 9 and 10 sampled the target at the prior's recommended scale)
+        data["hold"] = SizeHoldConfig(**{"warmup": 0, "guidance": None, **data.get("hold", {})})
         data["field"] = FieldConfig.from_dict(data["field"])
         data["render"] = RenderConfig(**data["render"])
         data["shading"] = methods.ShadingConfig(**data["shading"])
@@ -571,7 +576,12 @@ class Trainer:
         done at the first check, or earlier by whoever wants it out of the way)."""
         cfg = self.config
         self.size_hold.target = prior_area(
-            self.prior, cfg.prompt, cfg.hold.samples_per_view, cfg.hold.ddim_steps, cfg.seed
+            self.prior,
+            cfg.prompt,
+            cfg.hold.samples_per_view,
+            cfg.hold.ddim_steps,
+            cfg.seed,
+            cfg.hold.guidance,
         )
 
     def size_hold_state(self) -> dict | None:
