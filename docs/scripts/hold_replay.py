@@ -2,8 +2,8 @@
 
 ``run``: one Latent-NeRF run with the package's defaults but a ratio no render reaches, so it
 never holds; every 25 steps it logs the render's area (``size_hold.render_area``, what the
-hold's check measures) and the IoU at the benchmark's 8 evaluation views (opacity > 0.5
-against the truth's mask, as ``warpnerf evaluate`` scores it). The curve goes to OUT/NAME.json.
+hold's check measures) and the IoU at the benchmark's 8 evaluation views, scored as
+``warpnerf evaluate`` scores it (``outputs.evaluate_trainer``). The curve goes to OUT/NAME.json.
 
 ``replay``: for each ratio, the IoU each run would end with if held by the rule: the IoU at
 the first check from the warm-up on where the area has grown, from below, to ratio x the
@@ -25,38 +25,21 @@ from pathlib import Path
 import torch
 
 from warpnerf import size_hold
-from warpnerf.cameras import evaluation_cameras
 from warpnerf.catalogue import load_catalogue
-from warpnerf.evaluate import MASK_THRESHOLD, ground_truth
+from warpnerf.outputs import evaluate_trainer
 from warpnerf.prior.interface import load_prior
-from warpnerf.renderer import render_images
 from warpnerf.trainer import GenerateConfig, Trainer
 
 EVERY = 25
 
 
-def iou(trainer, cams, truth) -> float:
-    with torch.no_grad():
-        opacity = torch.cat(
-            [
-                render_images(
-                    trainer.field, trainer.grid, cams[i : i + 8], config=trainer.config.render
-                ).opacity
-                for i in range(0, len(cams), 8)
-            ]
-        )
-    pred, gt = opacity > MASK_THRESHOLD, truth.opacity > MASK_THRESHOLD
-    inter, union = (pred & gt).sum((1, 2)).float(), (pred | gt).sum((1, 2)).float()
-    return float((inter / union.clamp_min(1.0)).mean())
-
-
 def run(out: Path, prompt: str, seed: int, steps: int) -> None:
+    scene = load_catalogue().by_prompt(prompt)
+    if scene is None or steps < EVERY:
+        raise SystemExit(f"run needs a catalogue prompt and steps >= {EVERY}: {prompt!r}, {steps}")
     config = GenerateConfig(prompt=prompt, method="latent-nerf", seed=seed, steps=steps)
     config = replace(config, hold=replace(config.hold, ratio=10.0))  # never holds
     trainer = Trainer(config, load_prior(config.prior))
-    scene = load_catalogue().by_prompt(prompt)
-    cams = evaluation_cameras()
-    truth = ground_truth(scene, cams)
     rows = []
     while trainer.step < steps:
         record = trainer.train_step()
@@ -65,7 +48,8 @@ def run(out: Path, prompt: str, seed: int, steps: int) -> None:
             if ratio is None:
                 ratio = size_hold.render_area(trainer) / trainer.size_hold.target
             area = ratio * trainer.size_hold.target
-            rows.append({"step": trainer.step, "area": area, "iou": iou(trainer, cams, truth)})
+            iou = evaluate_trainer(trainer)["metrics"]["iou"]
+            rows.append({"step": trainer.step, "area": area, "iou": iou})
     out.mkdir(parents=True, exist_ok=True)
     doc = {"prompt": prompt, "seed": seed, "target": trainer.size_hold.target, "rows": rows}
     (out / f"{scene.id}-s{seed}.json").write_text(json.dumps(doc))
