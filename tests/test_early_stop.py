@@ -1,18 +1,22 @@
-"""The early stop (warpnerf.early_stop): a run stops once its views stop changing, after the
-schedule has reached its last value, and a stopped run is the prefix of the unstopped one."""
+"""The early stop (warpnerf.early_stop): a run stops once its occupied fraction stops changing,
+after the schedule has reached its last value, and a stopped run is the prefix of the unstopped
+one."""
 
 from __future__ import annotations
 
 import json
 
+import pytest
 from tiny import tiny_config
 
 from warpnerf import sds
+from warpnerf.early_stop import StopConfig, relative_change
 from warpnerf.generation import generate
 
 
 def _config(**stop):
     overrides = {("run", "steps"): 16, ("run", "early_stop"): True, ("run", "stop", "every"): 2}
+    overrides[("run", "stop", "window")] = 2
     overrides.update({("run", "stop", k): v for k, v in stop.items()})
     return tiny_config("dreamfusion", "tensorf", overrides)
 
@@ -32,7 +36,8 @@ def test_a_calm_run_stops_after_its_minimum_and_is_the_prefix_of_the_full_run(
         json.loads(r) for r in (tmp_path / "stop" / "metrics.jsonl").read_text().splitlines()
     ]
     assert [r["loss"] for r in rows if r["step"] <= 8] == [r["loss"] for r in stopped]
-    assert all(isinstance(r.get("change"), float) for r in stopped if r["step"] in (4, 6, 8))
+    checks = [r for r in stopped if r["step"] in (4, 6, 8)]
+    assert all(isinstance(r.get("occupied_change"), float) for r in checks)
 
 
 def test_a_run_that_keeps_changing_runs_to_its_last_step(tmp_path, prior, one_torch_thread):
@@ -63,17 +68,29 @@ def test_schedules_say_when_they_are_finished():
     assert overridden.finished(60, 100) and not overridden.finished(30, 100)
 
 
-def test_the_criterion_replay_reads_stop_steps_and_iou_off_full_runs():
-    from warpnerf.stop_tuning import choose, replay, stop_step
+def test_the_change_is_relative_to_the_fraction_now():
+    assert relative_change(0.2, 0.1) == 0.5 and relative_change(0.1, 0.1) == 0.0
+    assert relative_change(0.0, 0.0) == 0.0 and relative_change(0.0, 0.1) == float("inf")
 
-    # calm from step 300 on; the IoU peaks at 400 and sinks a little after
-    changes = {s: (0.05 if s < 300 else 0.001) for s in range(100, 1250, 50)}
+
+def test_a_window_that_is_not_a_multiple_of_the_check_interval_is_refused():
+    with pytest.raises(ValueError, match="window must be a multiple of every"):
+        StopConfig(every=50, window=120)
+
+
+def test_the_criterion_replay_reads_stop_steps_and_iou_off_full_runs():
+    from warpnerf.stop_tuning import Criterion, choose, replay, stop_step
+
+    # the occupied fraction shrinks until step 300 and then holds; the IoU peaks at 400
+    occupied = {s: max(0.1, 0.4 - s / 1000) for s in range(10, 1210, 10)}
     curve = {s: min(0.9, s / 400 * 0.9) - (0.01 if s > 600 else 0.0) for s in range(50, 1250, 50)}
-    run = {"key": "r", "steps": 1200, "changes": changes, "curve": curve}
-    assert stop_step(run, 0.01, 3, 0.25) == 400
-    assert stop_step(run, 0.01, 3, 0.5) == 600
-    assert stop_step(run, 0.0001, 3, 0.25) == 1200  # never calm: the full run
-    row = replay([run], 0.01, 3, 0.25)
-    assert row["saved"] == 1 - 400 / 1200 and abs(row["mean_delta"] - 0.01) < 1e-12
+    run = {"key": "r", "steps": 1200, "occupied": occupied, "curve": curve}
+    # window 100: calm from the check at 400 (300 -> 400 unchanged); three calm checks by 500
+    assert stop_step(run, Criterion(100, 0.01, 3, 0.25)) == 500
+    assert stop_step(run, Criterion(100, 0.01, 3, 0.75)) == 900
+    assert stop_step(run, Criterion(300, 0.01, 1, 0.0)) == 600
+    assert stop_step(run, Criterion(100, 0.0, 3, 0.25)) == 1200  # never calm: the full run
+    row = replay([run], Criterion(100, 0.01, 3, 0.25))
+    assert row["saved"] == 1 - 500 / 1200 and abs(row["mean_delta"] - 0.01) < 1e-12
     best, rows = choose([run])
     assert best["saved"] == max(r["saved"] for r in rows if r["worst_delta"] >= -0.02)

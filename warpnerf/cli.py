@@ -9,6 +9,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from warpnerf import wait_policy
 from warpnerf.cli_options import RUN_COMMANDS, UsageError
 
 
@@ -191,13 +192,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         if argv[:1] == ["train-prior"]:
+            wait_policy.choose()
             from warpnerf.prior.train import main as train_main
 
             return train_main(argv[1:])
+        command = argv[0] if argv else None
+        if command in RUN_COMMANDS:  # their parsers import torch: choose before
+            wait_policy.choose()
         try:
-            args = _build_parser(argv[0] if argv else None).parse_args(argv)
+            args = _build_parser(command).parse_args(argv)
         except SystemExit as exit_:  # --help (0) or a usage error (2), already printed
             return int(exit_.code or 0)
+        if command in ("bench", "prior"):
+            wait_policy.choose(planned_busy=getattr(args, "busy", 0))
         return _run(args)
     except BaseException as err:  # noqa: BLE001 (every way out is one line or a bug report)
         return _report(err, argv)

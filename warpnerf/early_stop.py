@@ -1,15 +1,18 @@
-"""Stop a run when its object has stopped changing (``--early-stop``; ``--steps`` is the bound).
+"""Stop a run when its geometry has stopped changing (``--early-stop``; ``--steps`` is the bound).
 
-Every ``every`` steps the hook renders the run's views (what evaluation and the turntable show:
-lit RGB for DreamFusion, the VAE decoding for Latent-NeRF) at ``CHECK_CAMERAS``, four fixed
-cameras around the object at ``side`` pixels, and measures the change since the last check:
-``change = mean |rgb - rgb_before| + mean |opacity - opacity_before|`` (no ground truth). The
-run stops once the change has stayed below ``tolerance`` for ``patience`` checks in a row, not
-before fraction ``min_fraction`` of ``--steps``, and only once the max-t schedule has reached the
-value it ends the run with (a constant schedule at once, an anneal when it is over): a
-schedule is defined over ``--steps`` and a run that stops early has taken its last value.
+The signal is the representation's ``occupied_fraction`` (the occupancy grid's occupied share
+for ``ngp`` and ``tensorf``, the proposal lattice's for ``nerfacto``, the share of the budget the
+Gaussians hold), which every step already measures and which moves smoothly where the renders
+do not: SDS redraws the noise each step, so renders keep changing by about 1 % between checks
+long after the shape has settled (docs/results.md, "The early stop"). Every ``every`` steps the
+hook compares the fraction with its value ``window`` steps before:
+``change = |occupied - occupied_before| / occupied``. The run stops once the change has stayed
+below ``tolerance`` for ``patience`` checks in a row, not before fraction ``min_fraction`` of
+``--steps``, and only once the max-t schedule has reached the value it ends the run with (a
+constant schedule at once, an anneal when it is over): a schedule is defined over ``--steps``
+and a run that stops early has taken its last value.
 
-The checks render without gradient and draw nothing from the run's generator, so a run that
+The hook reads what the step logged and draws nothing from the run's generator, so a run that
 stops at step S is, step for step, the first S steps of the run without the stop.
 """
 
@@ -17,10 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-
 from warpnerf import _checks
-from warpnerf.cameras import Cameras
 
 
 @dataclass(frozen=True)
@@ -29,10 +29,10 @@ class StopConfig:
 
     every: int = 50
     """Steps between checks."""
-    side: int = 32
-    """Pixels per side of the check renders."""
-    tolerance: float = 0.01
-    """Change below which a check counts as calm."""
+    window: int = 200
+    """Steps between the two occupied fractions a check compares (a multiple of every)."""
+    tolerance: float = 0.02
+    """Relative change of the occupied fraction below which a check counts as calm."""
     patience: int = 3
     """Calm checks in a row that stop the run."""
     min_fraction: float = 0.25
@@ -40,22 +40,28 @@ class StopConfig:
 
     def __post_init__(self) -> None:
         _checks.check_int("every", self.every, low=1)
-        _checks.check_int("side", self.side, low=4, high=256)
+        _checks.check_int("window", self.window, low=1)
+        if self.window % self.every:
+            raise ValueError(
+                f"window must be a multiple of every ({self.every}), got {self.window}"
+            )
         _checks.check_float("tolerance", self.tolerance, low=0.0)
         _checks.check_int("patience", self.patience, low=1)
         _checks.check_float("min_fraction", self.min_fraction, low=0.0, high=1.0)
 
 
-def check_cameras(side: int) -> Cameras:
-    """Four cameras around the object (azimuths 0, 90, 180, 270 at elevation 15)."""
-    return Cameras([0.0, 90.0, 180.0, 270.0], 15.0, 2.3, 45.0, resolution=side)
+def relative_change(now: float, before: float) -> float:
+    """|now - before| / now (an empty scene that stays empty has not changed)."""
+    if now <= 0.0:
+        return 0.0 if before <= 0.0 else float("inf")
+    return abs(now - before) / now
 
 
 class EarlyStop:
     """The stop as a step hook (module docstring).
 
     Args:
-        run: the ``generation.Generation`` (its ``views()``, ``schedule``, ``steps``; it gets
+        run: the ``generation.Generation`` (its ``schedule`` and ``steps``; it gets
             ``stop_reason`` when the hook stops it). config: the criterion. enabled: False
             measures and logs the change without stopping (for tuning the criterion).
     """
@@ -64,25 +70,25 @@ class EarlyStop:
 
     def __init__(self, run, config: StopConfig, enabled: bool = True) -> None:
         self.run, self.config, self.enabled = run, config, enabled
-        self.cameras = check_cameras(config.side)
-        self.before: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.history: dict[int, float] = {}  # check step -> occupied fraction, last window only
         self.calm = 0
 
     def after_step(self, step: int, record: dict) -> bool:
         """Check after ``step`` steps when one is due; the change goes into ``record``."""
-        if step % self.config.every:
+        cfg = self.config
+        if step % cfg.every:
             return False
-        images = self.run.views().images(self.cameras, albedo=False)
-        now = (images.rgb, images.opacity)
-        if self.before is not None:
-            change = (now[0] - self.before[0]).abs().mean() + (now[1] - self.before[1]).abs().mean()
-            record["change"] = float(change)
-            self.calm = self.calm + 1 if record["change"] < self.config.tolerance else 0
-        self.before = now
+        self.history[step] = float(record["occupied"])
+        before = self.history.get(step - cfg.window)
+        if before is not None:
+            change = relative_change(self.history[step], before)
+            record["occupied_change"] = change
+            self.calm = self.calm + 1 if change < cfg.tolerance else 0
+        self.history = {s: v for s, v in self.history.items() if s > step - cfg.window}
         if self.enabled and self._done(step):
             self.run.stop_reason = (
-                f"converged: the views changed by less than {self.config.tolerance:g} over "
-                f"{self.calm} checks {self.config.every} steps apart"
+                f"converged: the occupied fraction changed by less than {cfg.tolerance:g} "
+                f"over {cfg.window} steps at {self.calm} checks in a row"
             )
         return True
 
@@ -93,9 +99,8 @@ class EarlyStop:
         return run.schedule.finished(step, run.steps)
 
     def state_dict(self) -> dict:
-        before = None if self.before is None else [t.clone() for t in self.before]
-        return {"before": before, "calm": self.calm}
+        return {"history": dict(self.history), "calm": self.calm}
 
     def load_state_dict(self, state: dict) -> None:
-        self.before = None if state["before"] is None else tuple(state["before"])
+        self.history = {int(s): float(v) for s, v in state.get("history", {}).items()}
         self.calm = int(state["calm"])

@@ -191,7 +191,7 @@ def _tensorf_variants() -> list[tuple[str, str, dict]]:
 
 
 def convergence_runs(plan: Plan) -> list[RunSpec]:
-    """Both methods' defaults with the early stop's change measured every 50 steps but no stop
+    """Both methods' defaults with the early stop's check logged every 50 steps but no stop
     (its patience out of reach): the data ``stop_tuning`` chooses the criterion from."""
     from warpnerf import methods, representations
 

@@ -1,16 +1,18 @@
 """Choose the early stop's criterion by replaying finished runs (``warpnerf.early_stop``).
 
-A ``warpnerf experiments convergence`` folder holds full runs that logged the early stop's
-change every 50 steps (``change`` in metrics.jsonl) and their IoU against the ground truth at the
-same steps (``curve`` in result.json). A stopped run is exactly the prefix of its full run, so
-for any criterion (tolerance, patience, min_fraction) the step it would stop at, and the IoU it
-would end with, can be read off these runs without training again.
+A ``warpnerf experiments convergence`` folder holds full runs whose metrics.jsonl logged the
+occupied fraction at every check step (``occupied``) and whose result.json holds their IoU
+against the ground truth every 50 steps (``curve``). A stopped run is exactly the prefix of its
+full run, so for any criterion (window, tolerance, patience, min_fraction) the step it would stop
+at, and the IoU it would end with, can be read off these runs without training again.
 
-    python -m warpnerf.stop_tuning DIR [DIR ...]
+    python -m warpnerf.stop_tuning DIR [DIR ...]            # choose (tuning seeds)
+    python -m warpnerf.stop_tuning --default DIR [DIR ...]  # the default on other runs
 
-prints every criterion's mean and worst IoU change against the full runs and the share of
-steps saved, and the criterion chosen: the most steps saved with a mean IoU loss of at most
-``MEAN_LOSS`` and no run losing more than ``WORST_LOSS``.
+The first prints every criterion's mean and worst IoU change against the full runs and the share
+of steps saved, and the criterion chosen: the most steps saved with a mean IoU loss of at most
+``MEAN_LOSS`` and no run losing more than ``WORST_LOSS``. The second prints the default
+criterion's outcome per run and over all (the check on evaluation seeds).
 """
 
 from __future__ import annotations
@@ -19,52 +21,76 @@ import itertools
 import json
 import statistics
 import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from warpnerf.early_stop import StopConfig, relative_change
 
 MEAN_LOSS = 0.005
 WORST_LOSS = 0.02
-TOLERANCES = (0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02)
-PATIENCES = (2, 3, 4, 6)
+WINDOWS = (100, 200, 300)
+TOLERANCES = (0.005, 0.01, 0.02, 0.03, 0.05)
+PATIENCES = (1, 2, 3)
 MIN_FRACTIONS = (0.25, 0.4, 0.5)
 
 
+@dataclass(frozen=True)
+class Criterion:
+    window: int
+    tolerance: float
+    patience: int
+    min_fraction: float
+
+
 def load_runs(folders: list[Path]) -> list[dict]:
-    """Per finished run: its key, steps, {check step: change} and {step: IoU}."""
+    """Per finished run: its key, steps, {logged step: occupied} and {step: IoU}."""
     runs = []
     for folder in folders:
         for result_path in sorted(Path(folder).glob("runs/*/result.json")):
             result = json.loads(result_path.read_text())
             rows = [json.loads(line) for line in (result_path.parent / "metrics.jsonl").open()]
-            changes = {r["step"]: r["change"] for r in rows if "change" in r}
+            occupied = {r["step"]: r["occupied"] for r in rows if "occupied" in r}
             curve = {p["step"]: p["iou"] for p in result["curve"]}
             runs.append(
-                {"key": result["key"], "steps": result["steps"], "changes": changes, "curve": curve}
+                {
+                    "key": result["key"],
+                    "steps": result["steps"],
+                    "occupied": occupied,
+                    "curve": curve,
+                }
             )
     return runs
 
 
-def stop_step(run: dict, tolerance: float, patience: int, min_fraction: float) -> int:
-    """The step the criterion stops ``run`` at (its last step if it never does)."""
+def stop_step(run: dict, c: Criterion, every: int = StopConfig.every) -> int:
+    """The step ``c`` stops ``run`` at (its last step if it never does), as the hook checks."""
     calm = 0
-    for step in sorted(run["changes"]):
-        calm = calm + 1 if run["changes"][step] < tolerance else 0
-        if calm >= patience and step >= min_fraction * run["steps"]:
+    for step in range(every, run["steps"] + 1, every):
+        now, before = run["occupied"].get(step), run["occupied"].get(step - c.window)
+        if now is None or before is None:
+            continue
+        calm = calm + 1 if relative_change(now, before) < c.tolerance else 0
+        if calm >= c.patience and step >= c.min_fraction * run["steps"]:
             return step
     return run["steps"]
 
 
-def replay(runs: list[dict], tolerance: float, patience: int, min_fraction: float) -> dict:
+def outcome(run: dict, c: Criterion) -> tuple[int, float]:
+    """The stop step and the IoU change against the full run."""
+    step = stop_step(run, c)
+    final = run["curve"][run["steps"]]
+    return step, run["curve"].get(step, final) - final
+
+
+def replay(runs: list[dict], c: Criterion) -> dict:
     """A criterion's outcome over ``runs``: mean and worst IoU change, share of steps saved."""
     deltas, saved = [], []
     for run in runs:
-        step = stop_step(run, tolerance, patience, min_fraction)
-        final = run["curve"][run["steps"]]
-        deltas.append(run["curve"].get(step, final) - final)
+        step, delta = outcome(run, c)
+        deltas.append(delta)
         saved.append(1.0 - step / run["steps"])
     return {
-        "tolerance": tolerance,
-        "patience": patience,
-        "min_fraction": min_fraction,
+        **asdict(c),
         "mean_delta": statistics.fmean(deltas),
         "worst_delta": min(deltas),
         "saved": statistics.fmean(saved),
@@ -73,23 +99,43 @@ def replay(runs: list[dict], tolerance: float, patience: int, min_fraction: floa
 
 def choose(runs: list[dict]) -> tuple[dict | None, list[dict]]:
     """The chosen criterion (module docstring) and every criterion's outcome."""
-    rows = [replay(runs, *c) for c in itertools.product(TOLERANCES, PATIENCES, MIN_FRACTIONS)]
+    grid = itertools.product(WINDOWS, TOLERANCES, PATIENCES, MIN_FRACTIONS)
+    rows = [replay(runs, Criterion(*c)) for c in grid]
     good = [r for r in rows if r["mean_delta"] >= -MEAN_LOSS and r["worst_delta"] >= -WORST_LOSS]
     return (max(good, key=lambda r: (r["saved"], r["mean_delta"])) if good else None), rows
 
 
+def default_criterion() -> Criterion:
+    d = StopConfig()
+    return Criterion(d.window, d.tolerance, d.patience, d.min_fraction)
+
+
+def _print_default(runs: list[dict]) -> None:
+    c = default_criterion()
+    print(f"{len(runs)} runs; default criterion {json.dumps(asdict(c))}")
+    for run in runs:
+        step, delta = outcome(run, c)
+        print(f"  {run['key']:<32} stops at {step:>5} of {run['steps']}: IoU {delta:+.4f}")
+    print("over all:", json.dumps(replay(runs, c)))
+
+
 def main(argv: list[str] | None = None) -> int:
-    folders = [Path(a) for a in (sys.argv[1:] if argv is None else argv)]
-    runs = load_runs(folders)
+    args = sys.argv[1:] if argv is None else argv
+    check_default = "--default" in args
+    runs = load_runs([Path(a) for a in args if a != "--default"])
     if not runs:
         print("no finished runs with a curve", file=sys.stderr)
         return 2
+    if check_default:
+        _print_default(runs)
+        return 0
     best, rows = choose(runs)
     print(f"{len(runs)} runs; criterion: mean / worst IoU change, share of steps saved")
     for r in rows:
         print(
-            f"  tol {r['tolerance']:<6g} patience {r['patience']} min {r['min_fraction']:<4g}: "
-            f"{r['mean_delta']:+.4f} / {r['worst_delta']:+.4f}, saved {r['saved']:.2f}"
+            f"  window {r['window']:<4} tol {r['tolerance']:<6g} patience {r['patience']} "
+            f"min {r['min_fraction']:<4g}: {r['mean_delta']:+.4f} / {r['worst_delta']:+.4f}, "
+            f"saved {r['saved']:.2f}"
         )
     print("chosen:", json.dumps(best))
     return 0

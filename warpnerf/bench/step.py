@@ -34,6 +34,8 @@ from typing import Any
 
 import torch
 
+from warpnerf import wait_policy
+
 #: Autograd node name fragments -> the group they are reported in (first match wins).
 BACKWARD_GROUPS = (
     ("Convolution", "vae encoder (conv)"),
@@ -142,7 +144,7 @@ def bench_step(
     Returns:
         {"config": {...}, "s_per_step_median", "s_per_step": [..], "phases_s_per_step":
         {label: seconds per step}, "backward_s_per_step": {group: seconds per step},
-        "torch_threads"}.
+        "torch_threads", "omp_wait_policy"}.
     """
     from warpnerf import representations
 
@@ -169,6 +171,7 @@ def bench_step(
         "phases_s_per_step": per(_phases(dict(timers.seconds), sum(totals))),
         "backward_s_per_step": per(backward),
         "torch_threads": torch.get_num_threads(),
+        "omp_wait_policy": wait_policy.current(),
         "parameters": run.representation.num_parameters(),
     }
 
@@ -248,7 +251,8 @@ def format_report(result: dict[str, Any]) -> str:
         f"{c['method']} / {c['backend']} / {c['prompt']!r}: median "
         f"{result['s_per_step_median']:.3f} s/step over {result['steps']} steps after "
         f"{result['warmup']}, torch threads "
-        f"{result['torch_threads']}, {result['parameters']} parameters",
+        f"{result['torch_threads']} (OpenMP wait policy {result['omp_wait_policy']}), "
+        f"{result['parameters']} parameters",
     ]
     for title, key in (("step", "phases_s_per_step"), ("backward", "backward_s_per_step")):
         lines.append(f"  {title}:")
