@@ -21,7 +21,11 @@ import torch
 
 torch.set_num_threads(1)
 
-from warpnerf import cli, loop, runfolder  # noqa: E402 (after the thread count)
+# the prior's model classes take seconds to import: once here, not in each forked child
+from diffusers import AutoencoderKL, UNet2DConditionModel  # noqa: E402, F401
+from transformers import AutoTokenizer, CLIPTextModel  # noqa: E402, F401
+
+from warpnerf import cli, cli_runs, loop, runfolder  # noqa: E402, F401 (after the thread count)
 
 
 def _die() -> None:

@@ -450,7 +450,8 @@ def generate(
 
 
 def _outputs(run: Generation, folder: RunFolder, progress: bool) -> dict:
-    """The outputs the run's config asks for, with progress; the evaluation's dict."""
+    """The outputs the run's config asks for, with progress; the evaluation's dict and each
+    output's seconds (``output_s``)."""
     from warpnerf import outputs
 
     cfg, views, result = run.config.run, run.views(), {}
@@ -467,13 +468,15 @@ def _outputs(run: Generation, folder: RunFolder, progress: bool) -> dict:
             lambda: result.update(outputs.evaluate(views, run.config.prompt)),
         ),
     ]
+    seconds = {}
     for name, wanted, job in jobs:
         if wanted:
             start = time.perf_counter()
             job()
+            seconds[name] = time.perf_counter() - start
             if progress:
-                print(f"{name}: {time.perf_counter() - start:.1f} s", flush=True)
-    return result
+                print(f"{name}: {seconds[name]:.1f} s", flush=True)
+    return {**result, "output_s": seconds}
 
 
 def _train(run: Generation, folder: RunFolder, hook, progress: bool, stop_after) -> list[float]:
