@@ -94,3 +94,15 @@ def test_the_criterion_replay_reads_stop_steps_and_iou_off_full_runs():
     assert row["saved"] == 1 - 500 / 1200 and abs(row["mean_delta"] - 0.01) < 1e-12
     best, rows = choose([run])
     assert best["saved"] == max(r["saved"] for r in rows if r["worst_delta"] >= -0.02)
+
+
+def test_the_stop_is_on_by_default_except_on_gaussians(prior):
+    from warpnerf.early_stop import EarlyStop
+    from warpnerf.generation import Generation, RunConfig
+
+    assert RunConfig().early_stop
+    hooks = {}
+    for backend in ("tensorf", "gaussians"):
+        run = Generation(tiny_config("dreamfusion", backend), prior)
+        hooks[backend] = [type(h) for h in run.step_hooks]
+    assert EarlyStop in hooks["tensorf"] and EarlyStop not in hooks["gaussians"]

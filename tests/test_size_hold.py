@@ -122,7 +122,7 @@ def held_config(on: bool = True, **hold) -> GenerateConfig:
 
 def held_run(prior, config=None) -> tuple[Generation, SizeHoldHook, Loop]:
     run = Generation(config or held_config(), prior)
-    (hook,) = run.step_hooks
+    (hook,) = [h for h in run.step_hooks if isinstance(h, SizeHoldHook)]
     loop = Loop(run, lambda row: None, log_every=1, checkpoint_every=10**9, progress=False)
     return run, hook, loop
 
@@ -150,7 +150,7 @@ def test_the_target_samples_the_run_prompt_and_seed_at_the_configured_guidance(p
 
 def test_a_run_below_the_priors_size_is_the_unheld_run(prior):
     free = Generation(held_config(on=False), prior)
-    assert free.step_hooks == []
+    assert not any(isinstance(h, SizeHoldHook) for h in free.step_hooks)
     free_loop = Loop(free, lambda row: None, log_every=1, checkpoint_every=10**9, progress=False)
     held, hook, loop = held_run(prior)
     hook.hold.target = 1.0  # no render covers more than every pixel

@@ -74,8 +74,9 @@ class RunConfig:
     """Write mesh.ply (marching cubes on the density) at the end."""
     evaluate: bool = True
     """Score the result against the ground truth at the end (catalogue prompts)."""
-    early_stop: bool = False
-    """Stop once the object has stopped changing (``warpnerf.early_stop``); steps is the bound."""
+    early_stop: bool = True
+    """Stop once the geometry has stopped changing (``warpnerf.early_stop``; not on Gaussians);
+    steps is the bound."""
     stop: StopConfig = field(default_factory=StopConfig)
     """When a run counts as done."""
 
@@ -248,7 +249,7 @@ class Generation:
             *self.representation.regularisers(),
         ]
         self.step_hooks = self.method.hooks(self.representation, cfg)
-        if cfg.run.early_stop:
+        if cfg.run.early_stop and self.representation.occupancy_is_geometry:
             self.step_hooks.append(EarlyStop(self, cfg.run.stop))
         self.stop_reason: str | None = None
         self.lr_decay = cfg.run.lr_decay

@@ -43,7 +43,8 @@ class Criterion:
 
 
 def load_runs(folders: list[Path]) -> list[dict]:
-    """Per finished run: its key, steps, {logged step: occupied} and {step: IoU}."""
+    """Per finished run: its key, steps, {logged step: occupied}, {step: IoU} and {step: every
+    metric of the curve}."""
     runs = []
     for folder in folders:
         for result_path in sorted(Path(folder).glob("runs/*/result.json")):
@@ -57,6 +58,7 @@ def load_runs(folders: list[Path]) -> list[dict]:
                     "steps": result["steps"],
                     "occupied": occupied,
                     "curve": curve,
+                    "points": {p["step"]: p for p in result["curve"]},
                 }
             )
     return runs
@@ -111,12 +113,21 @@ def default_criterion() -> Criterion:
 
 
 def _print_default(runs: list[dict]) -> None:
+    """The default criterion per run as a markdown table (IoU and PSNR at the stop against the
+    full run) and its outcome over all."""
     c = default_criterion()
-    print(f"{len(runs)} runs; default criterion {json.dumps(asdict(c))}")
+    print(f"{len(runs)} runs; default criterion {json.dumps(asdict(c))}\n")
+    print("| run | stops at | IoU full → stopped | PSNR full → stopped |")
+    print("|---|---|---|---|")
     for run in runs:
-        step, delta = outcome(run, c)
-        print(f"  {run['key']:<32} stops at {step:>5} of {run['steps']}: IoU {delta:+.4f}")
-    print("over all:", json.dumps(replay(runs, c)))
+        step = stop_step(run, c)
+        full = run["points"][run["steps"]]
+        stopped = run["points"].get(step, full)
+        print(
+            f"| {run['key']} | {step} / {run['steps']} | {full['iou']:.3f} → "
+            f"{stopped['iou']:.3f} | {full['psnr']:.2f} → {stopped['psnr']:.2f} |"
+        )
+    print("\nover all:", json.dumps(replay(runs, c)))
 
 
 def main(argv: list[str] | None = None) -> int:

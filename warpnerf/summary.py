@@ -7,6 +7,8 @@ import statistics
 
 import torch
 
+from warpnerf import wait_policy
+
 
 def peak_rss_mb() -> float:
     """The process's peak resident memory so far, MB."""
@@ -29,4 +31,5 @@ def build(task, times: list[float], wall_s: float) -> dict:
         "parameters": task.representation.num_parameters(),
         **task.representation.log_fields(),
         "torch_threads": torch.get_num_threads(),
+        "omp_wait_policy": wait_policy.current(),
     }

@@ -16,9 +16,10 @@ import os
 import sys
 import time
 
-BUSY_CORES = 0.5
-"""Cores other processes keep busy from which the pool sleeps instead of spinning."""
-SAMPLE_S = 0.1
+BUSY_CORES = 0.75
+"""Cores other processes keep busy from which the pool sleeps instead of spinning (a
+CPU-bound neighbour reads about 1; a shell pipeline starting beside the command up to 0.5)."""
+SAMPLE_S = 0.2
 """Seconds over which the machine's CPU use is sampled."""
 
 

@@ -62,6 +62,9 @@ class Representation(Protocol):
     #: A number the adaptive max-t schedule watches settle (the occupancy grid's occupied
     #: fraction; for Gaussians the share of their budget in use).
     occupied_fraction: float
+    #: Whether ``occupied_fraction`` measures occupied space, so that the early stop may
+    #: read it as the geometry settling (False for Gaussians: their budget's share).
+    occupancy_is_geometry: bool
 
     def render_images(
         self,
@@ -179,6 +182,8 @@ class VolumeRepresentation:
     @property
     def aabb(self) -> tuple[float, ...]:
         return tuple(self.config.field.aabb)
+
+    occupancy_is_geometry: ClassVar[bool] = True
 
     @property
     def occupied_fraction(self) -> float:

@@ -212,6 +212,7 @@ class Gaussians:
 
     separable_density: ClassVar[bool] = True
     aabb: ClassVar[tuple[float, ...]] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
+    occupancy_is_geometry: ClassVar[bool] = False  # the early stop does not apply
 
     def __init__(self, config: GaussianSplatsConfig, head: Head, generator: torch.Generator):
         if not isinstance(config, GaussianSplatsConfig):
