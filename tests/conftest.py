@@ -1,5 +1,13 @@
+import os
+
 import pytest
-import torch
+
+# Under pytest-xdist (`-n 2`) two workers share the two cores: torch's OpenMP pool sleeps
+# between regions instead of spinning on a descheduled peer (warpnerf/wait_policy.py).
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402 (after the wait policy: libgomp reads it when torch loads it)
 
 from warpnerf import _wp
 
