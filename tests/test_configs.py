@@ -177,6 +177,7 @@ def test_an_old_run_folder_migrates_every_value_it_holds(name):
 def test_the_old_run_folders_hold_the_runs_they_were():
     """A few values by hand: what the recorder (tests/golden/record_v1.py) configured."""
     latent = runs.read_config(OLD_RUNS / "latent-nerf-ngp")
+    assert not latent.run.early_stop  # there was no early stop then
     assert (latent.prompt, latent.method.kind, latent.representation.kind) == (
         "a frog", "latent-nerf", "ngp")  # fmt: skip
     assert latent.representation.field.encoding == HashGridConfig(
@@ -294,3 +295,19 @@ def test_field_docs_reads_the_string_under_each_field():
 def test_an_override_of_a_field_that_does_not_exist_names_it(path):
     with pytest.raises(configs.ConfigError, match=".".join(path)):
         GenerateConfig.defaults("a red cube", "dreamfusion", "ngp", {path: 1})
+
+
+def test_a_schema_2_file_keeps_its_stop_off_and_loses_the_render_size():
+    """Schema 2 compared renders to stop (``run.stop.side``, off by default): such a file loads
+    with the stop as it was, and without the size of renders no longer made."""
+    from warpnerf.generation import GenerateConfig
+
+    data = GenerateConfig(prompt="a red cube").to_dict()
+    data["schema"] = 2
+    data["run"]["stop"] = {**data["run"]["stop"], "side": 32}
+    del data["run"]["stop"]["window"]
+    loaded = GenerateConfig.from_dict(data)
+    assert loaded.run.early_stop and loaded.run.stop.window == 200  # as the file says / default
+    del data["run"]["early_stop"]
+    assert not GenerateConfig.from_dict(data).run.early_stop  # absent: the runs of that time
+    assert GenerateConfig.from_dict(loaded.to_dict()) == loaded  # written in schema 3 from then

@@ -24,8 +24,9 @@ import typing
 from collections.abc import Sequence
 from typing import Any
 
-#: The layout version written into config.json (1: the flat layout before this module).
-SCHEMA_VERSION = 2
+#: The layout version written into config.json (1: the flat layout before this module; 2: the
+#: early stop compared renders, ``run.stop.side`` their size, off by default).
+SCHEMA_VERSION = 3
 
 
 class ConfigError(ValueError):

@@ -94,6 +94,16 @@ class RunConfig:
         _checks.check_int("max_rollbacks", self.max_rollbacks, low=0)
 
 
+def _from_schema_2(data: dict) -> dict:
+    """A schema-2 (or migrated schema-1) dict as schema 3's: the early stop was off unless the
+    file says otherwise, and the size of the renders it compared (``side``) is gone."""
+    run = dict(data.get("run", {}))
+    run.setdefault("early_stop", False)
+    if "stop" in run:
+        run["stop"] = {k: v for k, v in run["stop"].items() if k != "side"}
+    return {**data, "run": run}
+
+
 @dataclass(frozen=True)
 class ScheduleConfig:
     """Which noise levels SDS samples (``warpnerf.sds``)."""
@@ -201,8 +211,11 @@ class GenerateConfig:
     def from_dict(cls, data: dict) -> GenerateConfig:
         """From ``to_dict``'s dict, or a config.json written before the schema (``migrate``)."""
         data = dict(data)
-        if data.pop("schema", 1) < 2:
+        schema = data.pop("schema", 1)
+        if schema < 2:
             data = schema_v1.generation(data)
+        if schema < 3:
+            data = _from_schema_2(data)
         data.pop("kind", None)
         for part, registry in (
             ("method", methods.CONFIGS),
