@@ -15,6 +15,7 @@ import pytest
 import torch
 from golden import compare
 
+from warpnerf import precision
 from warpnerf.runs import load_run
 
 #: On the recording host (``compare.same_host()``: the same CPU model and torch build) every
@@ -62,9 +63,12 @@ def assert_close_to_v1(name: str, measured: dict) -> None:
 
 @pytest.fixture
 def single_thread():
+    """One torch thread and bfloat16 MLPs on every CPU, as the golden runs were recorded (on
+    a CPU without bfloat16 units, so emulated: ``precision.emulating``)."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the golden runs were recorded on one torch thread
-    yield
+    torch.set_num_threads(1)
+    with precision.emulating():
+        yield
     torch.set_num_threads(threads)
 
 

@@ -20,8 +20,9 @@ small MLP whose first output is the density pre-activation and whose other outpu
   ``LatentHead(channels)``, raw channels (Latent-NeRF renders the prior's latents directly;
   they are unbounded).
 
-The MLP runs in bfloat16 under CPU autocast when ``bf16`` is set (this CPU's AMX units make it
-~4x cheaper than fp32, ``shared/notes/cpu-performance.md``); its outputs are float32.
+The MLP runs in bfloat16 autocast when ``bf16`` is set and the device computes bfloat16 in
+hardware (``warpnerf.precision``: AMX units make it ~4x cheaper than fp32; emulated, it would
+cost 10-20x); its outputs are float32.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from torch import nn
 
 from warpnerf import _checks
 from warpnerf.ops.hash_encoding import HashEncoding, HashGridConfig
+from warpnerf.precision import autocast_bf16
 
 DENSITY_ACTIVATIONS = ("softplus", "trunc_exp")
 
@@ -166,7 +168,8 @@ class FieldConfig:
     aabb: tuple[float, ...] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
     """The scene box mapped to the encoding's unit cube."""
     bf16: bool = True
-    """Run the MLP in bfloat16 autocast (CPU AMX); its outputs are float32."""
+    """Run the MLP in bfloat16 autocast where the CPU has bfloat16 units (AMX-BF16 or
+    AVX512-BF16; float32 elsewhere, ``warpnerf.precision``); its outputs are float32."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.encoding, HashGridConfig):
@@ -228,10 +231,8 @@ class NeRFField(nn.Module):
         _checks.check_tensor("points", points, shape=[None, 3], dtypes=[torch.float32])
         unit = (points - self.box_min) / self.box_size
         features = self.encoding(unit.contiguous())
-        if self.config.bf16 and features.device.type == "cpu":
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                return self.mlp(features).float()
-        return self.mlp(features)
+        with autocast_bf16(self.config.bf16, features.device):
+            return self.mlp(features).float()
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World points [M, 3] float32 -> (density [M] >= 0, head [M, out_channels])."""

@@ -65,6 +65,7 @@ from warpnerf.field import density_blob
 from warpnerf.ops import marching
 from warpnerf.ops import proposal as ops
 from warpnerf.ops.hash_encoding import HashEncoding, HashGridConfig
+from warpnerf.precision import autocast_bf16
 
 
 def _small_grid(max_resolution: int) -> HashGridConfig:
@@ -109,7 +110,8 @@ class ProposalConfig:
     aabb: tuple[float, ...] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
     """The scene box: samples lie inside it; mapped to the encodings' unit cube."""
     bf16: bool = False
-    """Run the proposal MLPs under bfloat16 autocast on the CPU (16 wide: it buys nothing)."""
+    """Run the proposal MLPs under bfloat16 autocast where the CPU has bfloat16 units (16 wide:
+    it buys nothing)."""
     occupancy_resolution: int = 32
     """Cells per axis of the lattice ``occupied_fraction`` is measured on."""
     occ_threshold: float = 0.01
@@ -180,11 +182,8 @@ class ProposalNetwork(nn.Module):
         """World points [M, 3] float32 -> density [M] >= 0."""
         unit = ((points - self.box_min) / self.box_size).contiguous()
         features = self.encoding(unit)
-        if self.config.bf16 and features.device.type == "cpu":
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                raw = self.mlp(features).float()[:, 0]
-        else:
-            raw = self.mlp(features)[:, 0]
+        with autocast_bf16(self.config.bf16, features.device):
+            raw = self.mlp(features).float()[:, 0]
         cfg = self.config
         if cfg.blob_density:
             raw = raw + density_blob(points, cfg.blob_density, cfg.blob_radius)

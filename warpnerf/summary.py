@@ -7,7 +7,7 @@ import statistics
 
 import torch
 
-from warpnerf import wait_policy
+from warpnerf import precision, wait_policy
 
 
 def peak_rss_mb() -> float:
@@ -19,8 +19,10 @@ def build(task, times: list[float], wall_s: float) -> dict:
     """The summary of a finished ``loop.Task``: what it was (``task.summary_fields()``), its
     steps, ``wall_time_s`` (this session's loop), ``train_time_s`` (time in steps over every
     session), the median s/step of this session (its first 5 steps left out when there are
-    more), peak RSS, parameters, the representation's ``log_fields`` (the Gaussians' count)
-    and torch threads. Evaluation and outputs are added by the caller."""
+    more), peak RSS, parameters, the representation's ``log_fields`` (the Gaussians' count),
+    torch threads, the OpenMP wait policy and whether the CPU computes bfloat16 in hardware
+    (``bf16_units``: where it does not, the fields' MLPs run float32). Evaluation and outputs
+    are added by the caller."""
     return {
         **task.summary_fields(),
         "steps": task.step,
@@ -32,4 +34,5 @@ def build(task, times: list[float], wall_s: float) -> dict:
         **task.representation.log_fields(),
         "torch_threads": torch.get_num_threads(),
         "omp_wait_policy": wait_policy.current(),
+        "bf16_units": precision.cpu_has_bf16_units(),
     }

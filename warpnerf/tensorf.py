@@ -19,8 +19,8 @@ by Warp kernels (``warpnerf.ops.tensorf``; conventions in ``warpnerf.kernels.ten
   basis matrix (linear, no bias) to ``appearance_dim`` features, then by a small MLP (one
   hidden layer of ``hidden`` units, ReLU) to the head it is built with: albedo (3 channels
   through a sigmoid, DreamFusion) or latent (raw channels, Latent-NeRF). No view
-  direction: the score-distillation fields here are view-independent. The MLP runs in
-  bfloat16 under CPU autocast when ``bf16`` is set, as NeRFField's MLP; the basis stays
+  direction: the score-distillation fields here are view-independent. The MLP runs in bfloat16
+  autocast when ``bf16`` is set, as NeRFField's MLP (``warpnerf.precision``); the basis stays
   float32 (faster: see ``forward``).
 
 Points outside the box are sampled at their **clamped** coordinates (the kernels clamp to the
@@ -50,6 +50,7 @@ from torch import nn
 from warpnerf import _checks
 from warpnerf.field import AlbedoHead, Head, check_density, check_head, density_blob, trunc_exp
 from warpnerf.ops.tensorf import init_vm_factors, vm_sample
+from warpnerf.precision import autocast_bf16
 
 
 @dataclass(frozen=True)
@@ -82,8 +83,8 @@ class TensoRFFieldConfig:
     aabb: tuple[float, ...] = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
     """The scene box mapped to the factors' unit cube."""
     bf16: bool = True
-    """Run the head MLP in bfloat16 autocast (CPU AMX; the basis stays float32); outputs are
-    float32."""
+    """Run the head MLP in bfloat16 autocast where the CPU has bfloat16 units (float32
+    elsewhere, ``warpnerf.precision``; the basis stays float32); outputs are float32."""
 
     def __post_init__(self) -> None:
         _checks.check_int("resolution", self.resolution, low=1, high=1024)
@@ -207,11 +208,8 @@ class TensoRFField(nn.Module):
         # The basis stays float32 even with bf16: under autocast its thin weight gradient
         # (27 x M times M x 36) is far slower than in float32.
         features = self.basis(vm_sample(unit, self.appearance_planes, self.appearance_lines))
-        if self.config.bf16 and features.device.type == "cpu":
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                head = self.mlp(features).float()
-        else:
-            head = self.mlp(features)
+        with autocast_bf16(self.config.bf16, features.device):
+            head = self.mlp(features).float()
         return density, self.head.activate(head)
 
     def density(self, points: torch.Tensor) -> torch.Tensor:

@@ -2,7 +2,8 @@
 redesign) and ``v2`` (recorded by this file with today's code, after the prior's noise table
 became the diffusers scheduler's).
 
-``run_combo`` repeats a golden run with today's API (30 steps at seed 0, one torch thread) and
+``run_combo`` repeats a golden run with today's API (30 steps at seed 0, one torch thread, the
+fields' bfloat16 MLPs emulated where the CPU has no units, as recorded) and
 ``measure`` gives the same numbers the recorder stored; ``differences`` compares them.
 ``tests/test_golden.py`` asserts on it; run this file to print the differences to a golden
 set, or to record ``v2`` again (only where a change is meant to move the numbers):
@@ -133,7 +134,10 @@ def record(names: list[str], prior) -> None:
 
 
 def main(argv: list[str]) -> int:
+    from warpnerf import precision
+
     torch.set_num_threads(1)
+    precision.emulating().__enter__()  # the records' bfloat16 MLPs, on every CPU
     from warpnerf.prior.interface import load_prior
 
     prior = load_prior()

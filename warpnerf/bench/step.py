@@ -34,7 +34,7 @@ from typing import Any
 
 import torch
 
-from warpnerf import wait_policy
+from warpnerf import precision, wait_policy
 
 #: Autograd node name fragments -> the group they are reported in (first match wins).
 BACKWARD_GROUPS = (
@@ -144,7 +144,7 @@ def bench_step(
     Returns:
         {"config": {...}, "s_per_step_median", "s_per_step": [..], "phases_s_per_step":
         {label: seconds per step}, "backward_s_per_step": {group: seconds per step},
-        "torch_threads", "omp_wait_policy"}.
+        "torch_threads", "omp_wait_policy", "bf16_units"}.
     """
     from warpnerf import representations
 
@@ -172,6 +172,7 @@ def bench_step(
         "backward_s_per_step": per(backward),
         "torch_threads": torch.get_num_threads(),
         "omp_wait_policy": wait_policy.current(),
+        "bf16_units": precision.cpu_has_bf16_units(),
         "parameters": run.representation.num_parameters(),
     }
 
@@ -252,6 +253,7 @@ def format_report(result: dict[str, Any]) -> str:
         f"{result['s_per_step_median']:.3f} s/step over {result['steps']} steps after "
         f"{result['warmup']}, torch threads "
         f"{result['torch_threads']} (OpenMP wait policy {result['omp_wait_policy']}), "
+        f"bfloat16 {'in hardware' if result['bf16_units'] else 'emulated (MLPs in float32)'}, "
         f"{result['parameters']} parameters",
     ]
     for title, key in (("step", "phases_s_per_step"), ("backward", "backward_s_per_step")):

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from warpnerf import _checks
+from warpnerf.precision import autocast_bf16
 
 
 def gain_opacity(
@@ -64,10 +65,10 @@ def encoded_background(
     grow.
 
     The fix is to ask the VAE: decode the render, encode it again (no gradient, bfloat16
-    autocast) and take the result as the background, blended with the same ``(1 - A)^gain``
-    weights that ``gain_opacity`` gave ``background``. Empty pixels then hold what the VAE puts
-    beside this very object, and the gradient reaches the field only through the opacity, as
-    before.
+    autocast where it runs in hardware, ``warpnerf.precision``) and take the result as the
+    background, blended with the same ``(1 - A)^gain`` weights that ``gain_opacity`` gave
+    ``background``. Empty pixels then hold what the VAE puts beside this very object, and the
+    gradient reaches the field only through the opacity, as before.
 
     Args:
         prior: the prior whose VAE made the latents.
@@ -76,8 +77,7 @@ def encoded_background(
             ([C], [H, W, C] or [1, H, W, C]). gain: the blend's exponent.
     """
     channels_first = latents.detach().permute(0, 3, 1, 2)
-    device_type = channels_first.device.type
-    with torch.no_grad(), torch.autocast(device_type, dtype=torch.bfloat16):
+    with torch.no_grad(), autocast_bf16(True, channels_first.device):
         decoded = prior.decode_latents(channels_first)
         again = prior.encode_image(decoded.float()).float()
     clear = (1.0 - opacity.clamp(0.0, 1.0)[..., None]).pow(gain)

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import torch
 
+from warpnerf.precision import cpu_has_bf16_units  # noqa: F401 (re-exported)
+
 #: The values ``load_prior(fast=...)`` accepts besides True / False.
 FAST_MODES = ("eager", "frozen", "split", "bf16", "compile", "cuda-graph")
 
@@ -287,18 +289,6 @@ class CudaGraphUNet:
             with torch.cuda.graph(graph, pool=self._pool):
                 out = run()
         return graph, inputs, out
-
-
-@functools.cache
-def cpu_has_bf16_units(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
-    """Whether this CPU computes bfloat16 in hardware: AMX-BF16 or AVX512-BF16 among the flags
-    of ``cpuinfo`` (Linux); False where the file is not there."""
-    if not cpuinfo.is_file():
-        return False
-    for line in cpuinfo.read_text(encoding="utf-8", errors="replace").splitlines():
-        if line.startswith("flags"):
-            return bool(set(line.partition(":")[2].split()) & {"amx_bf16", "avx512_bf16"})
-    return False
 
 
 def resolve_mode(fast: bool | str, device: torch.device) -> str:

@@ -13,8 +13,9 @@ last checkpoint and ends at the same weights as an uninterrupted run):
    ``unet_snr_gamma``), the prompt replaced by "" for
    ``p_uncond`` of the samples, AdamW warmup + cosine, gradient clipping, EMA of the UNet and
    text-encoder weights (the EMA pair is what ships: an EMA UNet beside a raw text encoder
-   would see embeddings it was never trained on). bf16 autocast (AMX) and diffusers' classic
-   attention processor (its small-sequence backward beats SDPA's on this CPU) while training.
+   would see embeddings it was never trained on). bf16 autocast (where the CPU has bf16 units:
+   ``warpnerf.precision``) and diffusers' classic attention processor (its small-sequence backward
+   beats SDPA's on this CPU) while training.
 5. export: the diffusers folder (``warpnerf.prior.models.save_prior``), ``losses.csv``,
    ``warpnerf_prior.json``; then a quick guidance check (DDIM samples classified by their
    nearest held-out render) that picks the recommended guidance.
@@ -48,6 +49,7 @@ from tqdm.auto import tqdm
 
 from warpnerf import _checks
 from warpnerf.catalogue import VIEW_WORDS, load_catalogue, prompt_with_view
+from warpnerf.precision import autocast_bf16
 from warpnerf.prior import models as M
 from warpnerf.prior.dataset import build_split, load_split
 
@@ -104,7 +106,7 @@ class TrainConfig:
     p_uncond: float = 0.18
     """Share of samples whose prompt is replaced by "" (the unconditional branch)."""
     bf16: bool = True
-    """bf16 autocast while training (faster on CPUs with AMX bf16 units)."""
+    """bf16 autocast while training, on CPUs with bf16 units (``warpnerf.precision``)."""
     channels_last: bool = False
     """Channels-last tensors while training (measured slower for both models here)."""
     threads: int = 2
@@ -360,7 +362,7 @@ def _vae_stage(run: _Run, images: torch.Tensor):
             idx = torch.randint(len(images), (cfg.vae_batch,), generator=g)
             x = _images_to_model(images[idx], cfg.channels_last)
             weight = 1.0 + (cfg.vae_fg_weight - 1.0) * (x < 0.99).any(1, keepdim=True).float()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            with autocast_bf16(cfg.bf16, "cpu"):
                 post = model.encode(x).latent_dist
                 z = post.mean + post.std * torch.randn(post.mean.shape, generator=g)
                 err = model.decode(z).sample.float() - x
@@ -427,7 +429,7 @@ def _unet_stage(run: _Run, latents: torch.Tensor, labels: torch.Tensor, table: t
             x_t, v = a * x0 + s * noise, a * noise - s * x0
             if cfg.channels_last:
                 x_t = x_t.contiguous(memory_format=torch.channels_last)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            with autocast_bf16(cfg.bf16, "cpu"):
                 context = text(table).last_hidden_state[label]
                 pred = model(x_t, t, encoder_hidden_states=context).sample.float()
             weight = v_loss_weights(abar[t], cfg.unet_snr_gamma).view(-1, 1, 1, 1)
