@@ -52,3 +52,17 @@ def test_fields_without_bf16_units_compute_exactly_as_float32(monkeypatch):
     for (_, h), (_, h0) in zip([f(points) for f in _fields(True)], exact, strict=True):
         assert h.dtype == torch.float32 and not torch.equal(h, h0)
         torch.testing.assert_close(h, h0, rtol=0.05, atol=0.02)
+
+
+def test_bench_step_emulate_bf16_runs_the_step_inside_the_emulation(monkeypatch, capsys):
+    from warpnerf.bench import step
+    from warpnerf.cli import main
+
+    monkeypatch.setattr(precision, "cpu_has_bf16_units", lambda: False)
+    seen = []
+    monkeypatch.setattr(
+        step, "bench_step", lambda **kw: seen.append(precision.bf16_runs(True, "cpu")) or {}
+    )
+    assert main(["bench", "step", "--json", "--emulate-bf16"]) == 0
+    assert main(["bench", "step", "--json"]) == 0
+    assert seen == [True, False]

@@ -87,6 +87,11 @@ def _add_bench(commands) -> None:
     step.add_argument(
         "--busy", type=int, default=0, help="CPU-bound processes beside the run (default 0)"
     )
+    step.add_argument(
+        "--emulate-bf16",
+        action="store_true",
+        help="bf16 MLPs even on a CPU without bf16 units (to measure what emulation costs)",
+    )
 
 
 def _add_prior(commands) -> None:
@@ -142,6 +147,7 @@ def _run(args: argparse.Namespace) -> int:
                 steps=args.steps,
                 warmup=args.warmup,
                 threads=args.threads,
+                emulate_bf16=args.emulate_bf16,
             )
     if args.command == "experiments":
         from warpnerf import cli_experiments

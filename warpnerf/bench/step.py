@@ -263,9 +263,11 @@ def format_report(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(as_json: bool = False, **kwargs) -> int:
-    """Run ``bench_step`` and print the breakdown (or one JSON object with ``as_json``)."""
-    with contextlib.redirect_stdout(sys.stderr):
+def main(as_json: bool = False, emulate_bf16: bool = False, **kwargs) -> int:
+    """Run ``bench_step`` and print the breakdown (or one JSON object with ``as_json``);
+    ``emulate_bf16``: inside ``precision.emulating()`` (bf16 MLPs without bf16 units)."""
+    emulation = precision.emulating() if emulate_bf16 else contextlib.nullcontext()
+    with contextlib.redirect_stdout(sys.stderr), emulation:
         result = bench_step(**kwargs)
     print(json.dumps(result, indent=2) if as_json else format_report(result))
     return 0
