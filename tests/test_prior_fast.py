@@ -23,6 +23,7 @@ import torch
 
 from warpnerf.bench.unet import _inputs
 from warpnerf.prior import fast
+from warpnerf.prior.cached import CachedPrior
 from warpnerf.prior.interface import load_prior
 from warpnerf.prior.models import TINY, build_unet
 
@@ -82,14 +83,14 @@ def test_load_prior_fast_switch(prior, reference, monkeypatch, tmp_path):
     (x, t, c), _ = reference
     monkeypatch.setenv("WARPNERF_CACHE_DIR", str(tmp_path))
     fast_prior = load_prior()
-    assert isinstance(fast_prior.unet_runner, fast.FrozenUNet)
+    assert isinstance(fast_prior, CachedPrior)  # the frozen trace, kept in the prior's cache
     assert isinstance(prior.unet_runner, fast.EagerUNet)  # fast=False: the exact path
     emb = fast_prior.encode_text(["a red cube, front view", "a red cube, side view"])
     eps_fast = fast_prior.predict_noise_cfg(x[:2], t[:2], emb, 5.0)
     eps_exact = prior.predict_noise_cfg(x[:2], t[:2], emb, 5.0)
     # (1 + 2 s) times the frozen tolerance, s = 5.
     torch.testing.assert_close(eps_fast, eps_exact, rtol=0, atol=11 * 1e-6 * 4.7)
-    assert list(tmp_path.glob("unet/unet-*.pt"))  # its trace is kept for the next process
+    assert list(tmp_path.glob("prior/*/unet-*.pt"))  # its trace is kept for the next process
 
 
 def test_bad_fast_values_are_named():

@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from warpnerf.prior import interface
-from warpnerf.prior.interface import load_prior
+from warpnerf.prior.cached import CachedPrior
+from warpnerf.prior.interface import DiffusersPrior, load_prior
 from warpnerf.prior.oracle import OraclePrior
 from warpnerf.prior.schedule import PREDICTION_TYPES, ddim_scheduler, epsilon_from_prediction
 
@@ -136,14 +137,32 @@ def folders(tmp_path_factory) -> dict[str, Path]:
     return {k: write_tiny_prior(base / k, k) for k in ("embedded", "sd")}
 
 
+def _diffusers_prior(folder):
+    """The loader under test, without the cache that ``load_prior`` puts in front of it."""
+    return DiffusersPrior(folder, torch.device("cpu"), torch.float32, "frozen")
+
+
 @pytest.fixture(scope="module")
 def embedded(folders):
-    return load_prior(folders["embedded"])
+    return _diffusers_prior(folders["embedded"])
 
 
 @pytest.fixture(scope="module")
 def sd(folders):
-    return load_prior(folders["sd"])
+    return _diffusers_prior(folders["sd"])
+
+
+def test_load_prior_puts_the_cache_in_front_of_both_layouts(folders, sd, monkeypatch, tmp_path):
+    monkeypatch.setenv("WARPNERF_CACHE_DIR", str(tmp_path))
+    for _ in range(2):  # cold, then warm
+        cached = load_prior(folders["sd"])
+        assert isinstance(cached, CachedPrior)
+        prompts = ["an open vocabulary takes any words", "a red cube"]
+        assert torch.equal(cached.encode_text(prompts), sd.encode_text(prompts))
+        x = torch.randn(2, sd.latent_channels, 8, 8, generator=torch.Generator().manual_seed(0))
+        t, emb = torch.tensor([5, 500]), sd.encode_text(prompts)
+        assert torch.equal(cached.predict_noise(x, t, emb), sd.predict_noise(x, t, emb))
+    assert cached.full is None and not cached.closed_vocabulary
 
 
 def test_attributes_and_shapes(embedded, sd):

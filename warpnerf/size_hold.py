@@ -21,12 +21,18 @@ own samples of the prompt have it.
   A run that never grows to that size is the unheld run, step for step.
 
 The hold's state (target, step of the hold, last ratio) is in the run's checkpoint; the values
-of the defaults and why: docs/results.md.
+of the defaults and why: docs/results.md. The target depends only on the prior, the prompt, the
+seed and the options, so the cached prior keeps it (``Prior.memo``): a second run of a prompt
+and seed does not sample it again.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -86,9 +92,30 @@ def prior_area(
     noise)."""
     from warpnerf.prior.sample import sample_prompts
 
-    texts = [prompt_with_view(prompt, v) for v in VIEW_WORDS for _ in range(samples_per_view)]
-    samples = sample_prompts(prior, texts, seed=seed, guidance=guidance, steps=ddim_steps)
-    return float(image_areas(samples).mean())
+    def compute() -> float:
+        texts = [prompt_with_view(prompt, v) for v in VIEW_WORDS for _ in range(samples_per_view)]
+        samples = sample_prompts(prior, texts, seed=seed, guidance=guidance, steps=ddim_steps)
+        return float(image_areas(samples).mean())
+
+    memo = getattr(prior, "memo", None)
+    if memo is None:
+        return compute()
+    key = {
+        "what": "size_hold.prior_area", "prompt": prompt, "samples_per_view": samples_per_view,
+        "ddim_steps": ddim_steps, "seed": seed, "guidance": guidance, "code": _code_digest(),
+    }  # fmt: skip
+    return memo(key, compute)
+
+
+@functools.cache
+def _code_digest() -> str:
+    """sha256 of the sources the prior's area is computed by (a change makes a new memo)."""
+    from warpnerf.prior import classifier, sample, schedule
+
+    digest = hashlib.sha256()
+    for module in (sys.modules[__name__], classifier, sample, schedule):
+        digest.update(Path(module.__file__).read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def render_area(method, representation) -> float:

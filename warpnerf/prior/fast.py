@@ -156,15 +156,21 @@ def _trace_digest(unet: torch.nn.Module, signature: tuple) -> str:
     return digest.hexdigest()[:32]
 
 
-def default_cache_dir() -> Path | None:
+def cache_root() -> Path | None:
     """``$WARPNERF_CACHE_DIR`` (``off``: no cache), else ``$XDG_CACHE_HOME/warpnerf`` or
-    ``~/.cache/warpnerf``; frozen traces go in its ``unet`` folder."""
+    ``~/.cache/warpnerf``."""
     root = os.environ.get("WARPNERF_CACHE_DIR")
     if root == "off":
         return None
     if not root:
         root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "warpnerf"
-    return Path(root) / "unet"
+    return Path(root)
+
+
+def default_cache_dir() -> Path | None:
+    """Where ``FrozenUNet`` keeps its traces: ``cache_root()``'s ``unet`` folder."""
+    root = cache_root()
+    return None if root is None else root / "unet"
 
 
 def _run_trace(module: torch.jit.ScriptModule, sample, t, context) -> torch.Tensor:

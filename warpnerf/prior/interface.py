@@ -15,7 +15,9 @@ for a Stable Diffusion folder).
 ``load_prior(path=None)`` loads a folder in the diffusers Stable Diffusion layout (see the prior
 contract); ``None`` is the embedded prior at ``warpnerf/prior/embedded/``. Its UNet runs on the
 device's fast path (``warpnerf.prior.fast``: a frozen TorchScript trace on the CPU, whose
-outputs equal eager's); ``fast=False`` calls the module eagerly, the exact float32 path.
+outputs equal eager's), served from an on-disk cache on the CPU (``warpnerf.prior.cached``:
+no diffusers import on a warm cache); ``fast=False`` calls the module eagerly, the exact float32
+path.
 
 A closed-vocabulary tokenizer (its unknown token is not also its bos/eos/pad token, as in the
 embedded prior's word-level one) makes ``encode_text`` reject the empty prompt (use
@@ -31,7 +33,7 @@ modules in eval mode; inputs must be on the prior's device; outputs have the inp
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -85,6 +87,11 @@ class Prior:
 
     def encode_text(self, prompts: Sequence[str]) -> torch.Tensor:
         raise NotImplementedError
+
+    def memo(self, key: dict, compute: Callable[[], float]) -> float:
+        """``compute()``, a number that depends only on this prior and ``key`` (JSON-able, with
+        whatever versions the number depends on); the cached prior keeps it on disk."""
+        return float(compute())
 
     def encode_unconditional(self) -> torch.Tensor:
         raise NotImplementedError
@@ -198,7 +205,15 @@ def load_prior(
     if dtype not in FLOAT_DTYPES:
         raise TypeError(f"dtype must be one of {FLOAT_DTYPES}, got {dtype}")
     device = torch.device(device)
-    return DiffusersPrior(Path(path), device, dtype, resolve_mode(fast, device))
+    mode = resolve_mode(fast, device)
+    if mode == "frozen" and device.type == "cpu" and dtype == torch.float32:
+        from warpnerf.prior.cached import CachedPrior, cache_folder
+
+        check_prior_folder(Path(path))
+        cache = cache_folder(Path(path))
+        if cache is not None:
+            return CachedPrior(Path(path), cache, device)
+    return DiffusersPrior(Path(path), device, dtype, mode)
 
 
 def read_json(folder: Path, relative: str) -> dict:
