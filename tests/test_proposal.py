@@ -1,6 +1,7 @@
 """The proposal sampler: kernels vs twins (bit for bit), losses vs direct formulas, the
 sampler's packed layout and state, and a small training run on an analytic shell."""
 
+import dataclasses
 import json
 import math
 
@@ -320,3 +321,40 @@ def test_training_on_a_shell_concentrates_the_samples():
     after = near_fraction()
     assert last < first / 5, (first, last)
     assert before < 0.35 and after > 0.7, (before, after)
+
+
+def test_empty_rays_are_culled_on_training_marches_only():
+    """``empty_opacity``: a training march gives field samples only to rays whose last proposal
+    level reaches that opacity, except every ``full_every``-th step; the losses see the culled
+    rays as transparent (the same losses as a full march with their weights zeroed)."""
+    cfg = dataclasses.replace(SMALL, empty_opacity=0.5, full_every=4)
+    o, d = _rays(200, 6)
+    sampler = ProposalSampler(cfg, torch.Generator().manual_seed(0))
+    sampler.step.fill_(1)
+    culled = sampler.march(o, d, 0.01, generator=torch.Generator().manual_seed(1))
+    culled_last = sampler._last
+    sampler.step.fill_(4)  # a full step: every ray, exactly the march without culling
+    full = sampler.march(o, d, 0.01, generator=torch.Generator().manual_seed(1))
+    plain = ProposalSampler(SMALL, torch.Generator().manual_seed(0))
+    plain.step.fill_(4)
+    want = plain.march(o, d, 0.01, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(full.t_starts, want.t_starts)
+    k, counts = cfg.num_field_samples, culled.packed_info[:, 1]
+    kept = counts > 0
+    assert 0 < int(kept.sum()) < int((full.packed_info[:, 1] > 0).sum())  # some, not all
+    opacity = culled_last["levels"][-1][1].detach().sum(1)  # the last level's, rays hitting
+    assert int((opacity >= 0.5).sum()) == int(kept.sum())
+    assert torch.equal(culled.t_starts.view(-1, k), culled_last["edges"][culled_last["keep"], :-1])
+    # the losses: culled rays count with zero weight
+    w = torch.rand(culled.t_starts.shape[0], generator=torch.Generator().manual_seed(2))
+    sampler._last = culled_last
+    got = sampler.interlevel_loss(w), sampler.distortion_loss(w)
+    padded = torch.zeros(culled_last["edges"].shape[0], k)
+    padded[culled_last["keep"]] = w.view(-1, k)
+    sampler._last = {**culled_last, "keep": None}
+    want = sampler.interlevel_loss(padded.view(-1)), sampler.distortion_loss(padded.view(-1))
+    assert torch.allclose(got[0], want[0]) and torch.allclose(got[1], want[1])
+    with torch.no_grad():  # renders sample every ray
+        assert torch.equal(sampler.march(o, d, 0.01).packed_info, full.packed_info)
+    with pytest.raises(ValueError, match="empty_opacity"):
+        ProposalConfig(empty_opacity=-0.1)

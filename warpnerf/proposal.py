@@ -118,6 +118,12 @@ class ProposalConfig:
     """Opacity over one step above which a lattice cell counts as occupied."""
     evaluate_every: int = 16
     """``update`` measures ``occupied_fraction`` when ``step % evaluate_every == 0``."""
+    empty_opacity: float = 0.0
+    """Training marches give no field samples to rays whose last proposal level composites to
+    an opacity below this (0: every ray that hits the box gets them); renders sample all."""
+    full_every: int = 16
+    """With ``empty_opacity``, the training marches of steps ``step % full_every == 0`` sample
+    every ray, so the proposals learn density that grows where they saw none."""
 
     def __post_init__(self) -> None:
         levels = self.num_proposal_samples
@@ -147,6 +153,8 @@ class ProposalConfig:
         _checks.check_int("occupancy_resolution", self.occupancy_resolution, low=1, high=256)
         _checks.check_float("occ_threshold", self.occ_threshold, low=0.0)
         _checks.check_int("evaluate_every", self.evaluate_every, low=1)
+        _checks.check_float("empty_opacity", self.empty_opacity, low=0.0, high=1.0)
+        _checks.check_int("full_every", self.full_every, low=1)
 
 
 class ProposalNetwork(nn.Module):
@@ -319,9 +327,21 @@ class ProposalSampler(nn.Module):
             if store:
                 levels.append((edges, weights))
             edges = self._resample(edges, weights.detach(), n_next + 1, exponent, gen)
+        keep = self._kept_rays(weights.detach())
         if store:
-            self._last = {"levels": levels, "edges": edges}
-        return self._pack(rays, edges, n_rays)
+            self._last = {"levels": levels, "edges": edges, "keep": keep}
+        if keep is None:
+            return self._pack(rays, edges, n_rays)
+        return self._pack(rays[keep], edges[keep], n_rays)
+
+    def _kept_rays(self, weights: torch.Tensor) -> torch.Tensor | None:
+        """Indices of the rays (of those hitting the box) that get field samples, or None for
+        all: ``empty_opacity`` culls on training marches but every ``full_every``-th step."""
+        cfg = self.config
+        training = self.training and torch.is_grad_enabled()
+        if not cfg.empty_opacity or not training or int(self.step) % cfg.full_every == 0:
+            return None
+        return torch.nonzero(weights.sum(1) >= cfg.empty_opacity).squeeze(1)
 
     def _resample(self, edges, weights, num_edges, exponent, gen) -> torch.Tensor:
         """[H, K] new edges from the bins ``edges`` [H, N + 1] weighted by ``weights`` [H, N]."""
@@ -362,10 +382,14 @@ class ProposalSampler(nn.Module):
     def _final(self, weights: torch.Tensor) -> tuple[dict, torch.Tensor]:
         if self._last is None:
             raise RuntimeError("no march with grad enabled yet: the losses refer to the last one")
-        edges = self._last["edges"]
-        shape = [edges.shape[0] * (edges.shape[1] - 1)]
+        edges, keep = self._last["edges"], self._last.get("keep")
+        h, k = edges.shape[0], edges.shape[1] - 1
+        shape = [(h if keep is None else keep.numel()) * k]
         _checks.check_tensor("weights", weights, shape=shape, dtypes=[torch.float32])
-        return self._last, weights.view(edges.shape[0], edges.shape[1] - 1)
+        if keep is None:
+            return self._last, weights.view(h, k)
+        # Culled rays' field weights are zero: the field is transparent where it is not sampled.
+        return self._last, weights.new_zeros(h, k).index_copy(0, keep, weights.view(-1, k))
 
     def interlevel_loss(self, weights: torch.Tensor) -> torch.Tensor:
         """Mip-NeRF 360's interlevel loss, summed over proposal levels (scalar, module docstring).
