@@ -7,6 +7,13 @@ import pytest
 if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+# The tests fill a cache of their own, never the user's (~/.cache/warpnerf): some fake what
+# the prior computes, and the cached prior would keep the fakes (warpnerf/prior/cached.py).
+if "WARPNERF_CACHE_DIR" not in os.environ:
+    import tempfile
+
+    os.environ["WARPNERF_CACHE_DIR"] = tempfile.mkdtemp(prefix="warpnerf-test-cache-")
+
 import torch  # noqa: E402 (after the wait policy: libgomp reads it when torch loads it)
 
 from warpnerf import _wp

@@ -13,7 +13,7 @@ import math
 import pytest
 import torch
 
-from warpnerf import configs
+from warpnerf import configs, precision
 from warpnerf.field import AlbedoHead, FieldConfig, LatentHead, NeRFField, trunc_exp
 from warpnerf.ops.hash_encoding import HashGridConfig
 from warpnerf.twins.hashgrid import hash_encode_torch
@@ -161,7 +161,7 @@ def test_bf16_and_float32_agree_to_bf16_tolerance():
     bf16 = make_field(**exp, bf16=True)
     bf16.load_state_dict(fp32.state_dict())
     x = points_in((-1.0,) * 3 + (1.0,) * 3, 1000)
-    with torch.no_grad():
+    with torch.no_grad(), precision.emulating():  # bf16 on every CPU, emulated where no units
         d32, h32 = fp32(x)
         d16, h16 = bf16(x)
         raw_scale = max(float((d32.log() - fp32.blob(x)).abs().max()), 1.0)

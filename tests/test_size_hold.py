@@ -139,6 +139,7 @@ def test_the_target_samples_the_run_prompt_and_seed_at_the_configured_guidance(p
         return torch.ones(len(texts), 8, 8, 3)
 
     monkeypatch.setattr(sample, "sample_prompts", fake)
+    monkeypatch.setattr(prior, "memo", lambda key, compute: compute())  # keep no fake target
     for guidance in (1.0, None, 3.0):
         _, hook, _ = held_run(prior, held_config(samples_per_view=2, ddim_steps=3,
                                                  guidance=guidance))  # fmt: skip
