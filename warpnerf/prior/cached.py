@@ -36,7 +36,6 @@ from pathlib import Path
 
 import torch
 
-from warpnerf._checks import check_tensor
 from warpnerf.prior import fast
 from warpnerf.prior.interface import DiffusersPrior, Prior, check_prompts
 from warpnerf.prior.schedule import epsilon_from_prediction
@@ -252,11 +251,7 @@ class CachedPrior(Prior):
         self, noisy_latents: torch.Tensor, t: torch.Tensor, text_embeddings: torch.Tensor
     ) -> torch.Tensor:
         """As ``DiffusersPrior.predict_noise``, through the UNet's frozen trace."""
-        x = self._check_latents("noisy_latents", noisy_latents)
-        b = x.shape[0]
-        t = self._check_timesteps(t, b)
-        check_tensor("text_embeddings", text_embeddings, shape=(b, None, self.embedding_dim))
-        self._check_device("text_embeddings", text_embeddings)
+        x, t = self._check_noise_inputs(noisy_latents, t, text_embeddings)
         with torch.no_grad():
             inputs = (x.float(), t, text_embeddings.float())
             module = self._trace("unet", inputs)

@@ -159,6 +159,16 @@ class Prior:
             raise ValueError(f"t must be in [0, {high}], got {t.tolist()}")
         return t.expand(batch).long()
 
+    def _check_noise_inputs(self, noisy_latents, t, text_embeddings) -> tuple:
+        """``predict_noise``'s arguments checked (a prior with ``embedding_dim``): (latents, t as
+        [B] int64)."""
+        x = self._check_latents("noisy_latents", noisy_latents)
+        b = x.shape[0]
+        t = self._check_timesteps(t, b)
+        check_tensor("text_embeddings", text_embeddings, shape=(b, None, self.embedding_dim))
+        self._check_device("text_embeddings", text_embeddings)
+        return x, t
+
     def _check_device(self, name: str, value: torch.Tensor) -> None:
         if value.device != self.device:
             raise ValueError(
@@ -427,11 +437,7 @@ class DiffusersPrior(Prior):
         self, noisy_latents: torch.Tensor, t: torch.Tensor, text_embeddings: torch.Tensor
     ) -> torch.Tensor:
         """epsilon-hat [B, C, h, w] of x_t at integer steps t [B] (no grad; v / x0 converted)."""
-        x = self._check_latents("noisy_latents", noisy_latents)
-        b = x.shape[0]
-        t = self._check_timesteps(t, b)
-        check_tensor("text_embeddings", text_embeddings, shape=(b, None, self.embedding_dim))
-        self._check_device("text_embeddings", text_embeddings)
+        x, t = self._check_noise_inputs(noisy_latents, t, text_embeddings)
         with torch.no_grad():
             out = self.unet_runner(x.to(self.dtype), t, text_embeddings.to(self.dtype))
             abar = self._abar64[t].view(-1, 1, 1, 1)
