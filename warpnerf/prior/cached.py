@@ -228,24 +228,22 @@ class CachedPrior(Prior):
     def encode_image(self, rgb: torch.Tensor) -> torch.Tensor:
         """As ``DiffusersPrior.encode_image`` (differentiable), through the encoder's trace."""
         rgb = self._check_rgb(rgb)
-        x = rgb.float().permute(0, 3, 1, 2) * 2.0 - 1.0
+        x = self._vae_input(rgb)
         module = None if self._autocast(x.device) else self._trace("vae-encode", (x.detach(),))
         if module is None:
             return self._full().encode_image(rgb)
         with torch.jit.optimized_execution(False):  # the profiling executor's first calls are slow
-            mean = module(x)
-        return ((mean - self.shift_factor) * self.scaling_factor).to(rgb.dtype)
+            return self._scaled(module(x), rgb)
 
     def decode_latents(self, latents: torch.Tensor) -> torch.Tensor:
         """As ``DiffusersPrior.decode_latents``, through the decoder's trace."""
         latents = self._check_latents("latents", latents)
-        z = latents.float() / self.scaling_factor + self.shift_factor
+        z = self._unscaled(latents)
         module = None if self._autocast(z.device) else self._trace("vae-decode", (z.detach(),))
         if module is None:
             return self._full().decode_latents(latents)
         with torch.jit.optimized_execution(False):
-            x = module(z)
-        return ((x + 1.0) / 2.0).clamp(0.0, 1.0).permute(0, 2, 3, 1).to(latents.dtype)
+            return self._vae_output(module(z), latents)
 
     def predict_noise(
         self, noisy_latents: torch.Tensor, t: torch.Tensor, text_embeddings: torch.Tensor

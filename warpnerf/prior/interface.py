@@ -159,6 +159,21 @@ class Prior:
             raise ValueError(f"t must be in [0, {high}], got {t.tolist()}")
         return t.expand(batch).long()
 
+    # The VAE's affine maps, shared by every prior that runs a diffusers VAE (its own module or
+    # a trace of it): [B, H, W, 3] in [0, 1] <-> its input in [-1, 1], scaled <-> raw latents.
+    def _vae_input(self, rgb: torch.Tensor) -> torch.Tensor:
+        return rgb.to(self.dtype).permute(0, 3, 1, 2) * 2.0 - 1.0
+
+    def _scaled(self, mean: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        return ((mean - self.shift_factor) * self.scaling_factor).to(like.dtype)
+
+    def _unscaled(self, latents: torch.Tensor) -> torch.Tensor:
+        return latents.to(self.dtype) / self.scaling_factor + self.shift_factor
+
+    @staticmethod
+    def _vae_output(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        return ((x + 1.0) / 2.0).clamp(0.0, 1.0).permute(0, 2, 3, 1).to(like.dtype)
+
     def _check_noise_inputs(self, noisy_latents, t, text_embeddings) -> tuple:
         """``predict_noise``'s arguments checked (a prior with ``embedding_dim``): (latents, t as
         [B] int64)."""
@@ -422,16 +437,12 @@ class DiffusersPrior(Prior):
         Differentiable with respect to ``rgb`` (the VAE weights are frozen).
         """
         rgb = self._check_rgb(rgb)
-        x = rgb.to(self.dtype).permute(0, 3, 1, 2) * 2.0 - 1.0
-        mean = self.vae.encode(x).latent_dist.mean
-        return ((mean - self.shift_factor) * self.scaling_factor).to(rgb.dtype)
+        return self._scaled(self.vae.encode(self._vae_input(rgb)).latent_dist.mean, rgb)
 
     def decode_latents(self, latents: torch.Tensor) -> torch.Tensor:
         """[B, C, h, w] scaled latents -> [B, h*s, w*s, 3] RGB in [0, 1] (grad mode as called)."""
         latents = self._check_latents("latents", latents)
-        z = latents.to(self.dtype) / self.scaling_factor + self.shift_factor
-        x = self.vae.decode(z).sample
-        return ((x + 1.0) / 2.0).clamp(0.0, 1.0).permute(0, 2, 3, 1).to(latents.dtype)
+        return self._vae_output(self.vae.decode(self._unscaled(latents)).sample, latents)
 
     def predict_noise(
         self, noisy_latents: torch.Tensor, t: torch.Tensor, text_embeddings: torch.Tensor
