@@ -22,7 +22,7 @@ def _policy_in_a_fresh_process(code: str, env_extra: dict | None = None) -> str:
 
 def test_busy_neighbours_make_the_pool_sleep_before_torch_loads():
     code = (
-        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 1.0; "
+        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 1.0; w.other_warpnerf_commands = set; "
         "print(w.choose(), os.environ.get('OMP_WAIT_POLICY'))"
     )
     assert _policy_in_a_fresh_process(code) == "PASSIVE PASSIVE"
@@ -30,7 +30,7 @@ def test_busy_neighbours_make_the_pool_sleep_before_torch_loads():
 
 def test_an_idle_machine_keeps_libgomps_default():
     code = (
-        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.1; "
+        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.1; w.other_warpnerf_commands = set; "
         "print(w.choose(), os.environ.get('OMP_WAIT_POLICY'))"
     )
     assert _policy_in_a_fresh_process(code) == "default None"
@@ -38,7 +38,7 @@ def test_an_idle_machine_keeps_libgomps_default():
 
 def test_planned_busy_processes_count_as_busy():
     code = (
-        "from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.0; "
+        "from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.0; w.other_warpnerf_commands = set; "
         "print(w.choose(planned_busy=1))"
     )
     assert _policy_in_a_fresh_process(code) == "PASSIVE"
@@ -69,3 +69,40 @@ def test_busy_cores_sees_a_spinning_neighbour():
     finally:
         hog.kill()
         hog.wait()
+
+
+def test_another_warpnerf_command_makes_the_pool_sleep():
+    """Two commands started together each see an idle machine: the second counts the first."""
+    code = (
+        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.0; "
+        "w.other_warpnerf_commands = lambda: {12345}; "
+        "print(w.choose(), os.environ.get('OMP_WAIT_POLICY'))"
+    )
+    assert _policy_in_a_fresh_process(code) == "PASSIVE PASSIVE"
+
+
+def test_warpnerf_command_lines_are_recognised():
+    assert wait_policy._is_warpnerf(["/venv/bin/python3", "/venv/bin/warpnerf", "generate"])
+    assert wait_policy._is_warpnerf(["/venv/bin/warpnerf", "fit", "cube"])
+    assert wait_policy._is_warpnerf(["python", "-m", "warpnerf", "generate"])
+    assert not wait_policy._is_warpnerf(["/usr/bin/time", "-f", "%e", "warpnerf", "generate"])
+    assert not wait_policy._is_warpnerf(["python", "-c", "import warpnerf"])
+    assert not wait_policy._is_warpnerf([])
+
+
+def test_a_running_warpnerf_process_is_found(tmp_path):
+    script = tmp_path / "warpnerf"
+    script.write_text("import time\ntime.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, str(script)])
+    try:
+        import time
+
+        for _ in range(50):  # the child's cmdline is there once it has exec'd
+            if proc.pid in wait_policy.other_warpnerf_commands():
+                break
+            time.sleep(0.05)
+        assert proc.pid in wait_policy.other_warpnerf_commands()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.pid not in wait_policy.other_warpnerf_commands()

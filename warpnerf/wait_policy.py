@@ -6,8 +6,9 @@ small convolutions each wake the pool, and a sleeping pool pays a wake-up per re
 CPU-bound neighbour spinning loses badly: a thread spins at a barrier while the thread it waits
 for is descheduled (docs/generation.md, "Threads on a busy machine", has the numbers). libgomp
 reads ``OMP_WAIT_POLICY`` once, when torch loads it, so the choice is made before torch is
-imported: PASSIVE when other processes keep at least ``BUSY_CORES`` cores busy, libgomp's
-default otherwise. A policy the user set is kept.
+imported: PASSIVE when other processes keep at least ``BUSY_CORES`` cores busy, or when another
+warpnerf command is running (two commands started together each see an idle machine, and both
+would spin), libgomp's default otherwise. A policy the user set is kept.
 """
 
 from __future__ import annotations
@@ -45,6 +46,33 @@ def busy_cores(sample_s: float = SAMPLE_S) -> float:
     return (second[0] - first[0]) / (second[1] - first[1]) * (os.cpu_count() or 1)
 
 
+def _is_warpnerf(argv: list[str]) -> bool:
+    """Whether a command line runs the ``warpnerf`` CLI (its script or ``-m warpnerf``)."""
+    head = [os.path.basename(a) for a in argv[:2]]
+    return "warpnerf" in head or argv[1:3] == ["-m", "warpnerf"]
+
+
+def other_warpnerf_commands() -> set[int]:
+    """The pids of other processes that run the ``warpnerf`` CLI (from /proc; none where there
+    is no /proc). This process and its parent are left out."""
+    found, mine = set(), {os.getpid(), os.getppid()}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return found
+    for entry in entries:
+        if not entry.isdigit() or int(entry) in mine:
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as handle:
+                argv = [a.decode(errors="replace") for a in handle.read().split(b"\0") if a]
+        except OSError:  # gone, or not ours to read
+            continue
+        if _is_warpnerf(argv):
+            found.add(int(entry))
+    return found
+
+
 def choose(planned_busy: int = 0) -> str:
     """Set ``OMP_WAIT_POLICY`` for this process (module docstring) and return the policy in
     effect. ``planned_busy``: busy processes the command will start itself (``bench step
@@ -53,7 +81,7 @@ def choose(planned_busy: int = 0) -> str:
         return os.environ["OMP_WAIT_POLICY"].upper()
     if "torch" in sys.modules:  # libgomp is loaded: too late to choose
         return "default"
-    if planned_busy + busy_cores() >= BUSY_CORES:
+    if planned_busy + len(other_warpnerf_commands()) + busy_cores() >= BUSY_CORES:
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
         return "PASSIVE"
     return "default"
