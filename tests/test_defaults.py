@@ -61,16 +61,33 @@ def test_dreamfusion_render_and_shading():
 def test_learning_rate_entropy_and_blob_per_pair(method, representation):
     """Section 8: DreamFusion on TensoRF trains its factors at 0.02 with entropy 100 (the thin
     banana gains density); section 6: its blob falls at 0.4 of its slope beyond the radius (the
-    cone's base can grow). Every other pair keeps lr 0.01, entropy 0.01 and the linear blob."""
+    cone's base can grow). DreamFusion on the hash grid (ngp) takes the same entropy and blob
+    with a smaller field ("DreamFusion on the hash grid"). Every other pair keeps lr 0.01,
+    entropy 0.01 and the linear blob."""
     config = defaults(method, representation)
-    tuned = (method, representation) == ("dreamfusion", "tensorf")
-    assert config.representation.lr == (2e-2 if tuned else 1e-2)
+    tensorf = (method, representation) == ("dreamfusion", "tensorf")
+    hash_grid = (method, representation) == ("dreamfusion", "ngp")
+    assert config.representation.lr == (2e-2 if tensorf else 1e-2)
     assert config.representation.lr_mlp == 1e-3
-    assert config.regularisers.lambda_entropy == (100.0 if tuned else 1e-2)
+    assert config.regularisers.lambda_entropy == (100.0 if tensorf or hash_grid else 1e-2)
     assert config.regularisers.lambda_opacity == 0.0 and config.regularisers.entropy_ramp == 0.0
-    assert config.representation.field.blob_outer_slope == (0.4 if tuned else 1.0)
+    assert config.representation.field.blob_outer_slope == (0.4 if tensorf or hash_grid else 1.0)
     assert config.representation.field.blob_density == 10.0
     assert config.representation.field.blob_radius == 0.5
+
+
+@pytest.mark.parametrize(("method", "representation"), [p for p in PAIRS if p[1] != "tensorf"])
+def test_hash_grid_field_per_pair(method, representation):
+    """DreamFusion on ngp: 8 levels up to 128 cells and one hidden layer (cube, frog, castle at
+    a tuning seed: higher IoU at about half the time); every other hash-grid pair keeps 12
+    levels up to 512 and two hidden layers."""
+    field = defaults(method, representation).representation.field
+    small = (method, representation) == ("dreamfusion", "ngp")
+    assert (field.encoding.num_levels, field.encoding.max_resolution) == (
+        (8, 128) if small else (12, 512)
+    )
+    assert (field.encoding.log2_hashmap_size, field.encoding.base_resolution) == (16, 16)
+    assert (field.hidden, field.layers) == (64, 1 if small else 2)
 
 
 @pytest.mark.parametrize("representation", ["ngp", "nerfacto", "tensorf"])

@@ -29,6 +29,17 @@ STEPS = 30
 COMBOS = [
     f"{m}-{b}" for m in ("dreamfusion", "latent-nerf") for b in ("ngp", "nerfacto", "tensorf")
 ]
+#: The hash grid's field and entropy when DreamFusion's golden runs on it were recorded (its
+#: defaults have changed since: ``dreamfusion._tune_hash_grid``); the runs keep them, so they
+#: still pin the training layer.
+_HASH_GRID_AS_RECORDED = {
+    ("representation", "field", "encoding", "num_levels"): 12,
+    ("representation", "field", "encoding", "max_resolution"): 512,
+    ("representation", "field", "layers"): 2,
+    ("representation", "field", "blob_outer_slope"): 1.0,
+    ("regularisers", "lambda_entropy"): 1e-2,
+}
+RECORDED_WITH = {"dreamfusion-ngp": _HASH_GRID_AS_RECORDED}
 
 
 def cpu_signature() -> str:
@@ -96,7 +107,10 @@ def run_combo(name: str, prior, folder: Path) -> dict:
             else ("latent-nerf", name[len("latent-nerf-") :])
         )
         config = GenerateConfig.defaults(
-            "a red cube", method, backend, {("run", "steps"): STEPS, ("run", "log_every"): 1}
+            "a red cube",
+            method,
+            backend,
+            {("run", "steps"): STEPS, ("run", "log_every"): 1, **RECORDED_WITH.get(name, {})},
         )
         generate(config, folder, overwrite=True, progress=False, prior=prior, artifacts=False)
     rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]

@@ -100,11 +100,13 @@ class DreamFusionConfig:
     def tune(config):
         """DreamFusion's changes to a run's config (``generation.defaults``) on the
         representations it was tuned on (docs/results.md): ``_tune_tensorf``,
-        ``_tune_gaussians``."""
-        from warpnerf.representations import GaussianSplatsConfig, TensoRFConfig
+        ``_tune_hash_grid``, ``_tune_gaussians``."""
+        from warpnerf.representations import GaussianSplatsConfig, NGPConfig, TensoRFConfig
 
         if isinstance(config.representation, TensoRFConfig):
             return _tune_tensorf(config)
+        if isinstance(config.representation, NGPConfig):
+            return _tune_hash_grid(config)
         if isinstance(config.representation, GaussianSplatsConfig):
             return _tune_gaussians(config)
         return config
@@ -122,6 +124,20 @@ def _tune_tensorf(config):
     )
     regs = dataclasses.replace(config.regularisers, lambda_entropy=100.0)
     return dataclasses.replace(config, representation=rep, regularisers=regs)
+
+
+def _tune_hash_grid(config):
+    """On the hash grid: 8 levels up to 128 cells and one hidden layer (a 32-pixel render
+    supervises nothing finer, and the finer levels grew haze that took the whole run to
+    carve), with TensoRF's entropy 100 and blob slope 0.4, which only the smaller field
+    took."""
+    rep = config.representation
+    encoding = dataclasses.replace(rep.field.encoding, num_levels=8, max_resolution=128)
+    field = dataclasses.replace(rep.field, encoding=encoding, layers=1, blob_outer_slope=0.4)
+    regs = dataclasses.replace(config.regularisers, lambda_entropy=100.0)
+    return dataclasses.replace(
+        config, representation=dataclasses.replace(rep, field=field), regularisers=regs
+    )
 
 
 def _tune_gaussians(config):
