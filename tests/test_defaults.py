@@ -61,12 +61,12 @@ def test_dreamfusion_render_and_shading():
 def test_learning_rate_entropy_and_blob_per_pair(method, representation):
     """Section 8: DreamFusion on TensoRF trains its factors at 0.02 with entropy 100 (the thin
     banana gains density); section 6: its blob falls at 0.4 of its slope beyond the radius (the
-    cone's base can grow). DreamFusion on the hash grid (ngp) takes the same entropy and blob
-    with a smaller field ("DreamFusion on the hash grid"). Every other pair keeps lr 0.01,
-    entropy 0.01 and the linear blob."""
+    cone's base can grow). DreamFusion on the hash grid (ngp, nerfacto) takes the same entropy
+    and blob with a smaller field ("DreamFusion on the hash grid"). Every other pair keeps lr
+    0.01, entropy 0.01 and the linear blob."""
     config = defaults(method, representation)
     tensorf = (method, representation) == ("dreamfusion", "tensorf")
-    hash_grid = (method, representation) == ("dreamfusion", "ngp")
+    hash_grid = method == "dreamfusion" and representation in ("ngp", "nerfacto")
     assert config.representation.lr == (2e-2 if tensorf else 1e-2)
     assert config.representation.lr_mlp == 1e-3
     assert config.regularisers.lambda_entropy == (100.0 if tensorf or hash_grid else 1e-2)
@@ -78,11 +78,11 @@ def test_learning_rate_entropy_and_blob_per_pair(method, representation):
 
 @pytest.mark.parametrize(("method", "representation"), [p for p in PAIRS if p[1] != "tensorf"])
 def test_hash_grid_field_per_pair(method, representation):
-    """DreamFusion on ngp: 8 levels up to 128 cells and one hidden layer (cube, frog, castle at
-    a tuning seed: higher IoU at about half the time); every other hash-grid pair keeps 12
-    levels up to 512 and two hidden layers."""
+    """DreamFusion on ngp and nerfacto: 8 levels up to 128 cells and one hidden layer (at a
+    tuning seed, as high an IoU or higher at 0.56-0.74x the time); Latent-NeRF keeps 12 levels
+    up to 512 and two hidden layers."""
     field = defaults(method, representation).representation.field
-    small = (method, representation) == ("dreamfusion", "ngp")
+    small = method == "dreamfusion"
     assert (field.encoding.num_levels, field.encoding.max_resolution) == (
         (8, 128) if small else (12, 512)
     )

@@ -8,6 +8,9 @@ import sys
 
 from warpnerf import wait_policy
 
+#: No other warpnerf command counts (the suite may run CLI commands beside the test).
+ALONE = "w.other_warpnerf_commands = set; "
+
 
 def _policy_in_a_fresh_process(code: str, env_extra: dict | None = None) -> str:
     import os
@@ -22,24 +25,27 @@ def _policy_in_a_fresh_process(code: str, env_extra: dict | None = None) -> str:
 
 def test_busy_neighbours_make_the_pool_sleep_before_torch_loads():
     code = (
-        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 1.0; w.other_warpnerf_commands = set; "
-        "print(w.choose(), os.environ.get('OMP_WAIT_POLICY'))"
+        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 1.0; "
+        + ALONE
+        + "print(w.choose(), os.environ.get('OMP_WAIT_POLICY'))"
     )
     assert _policy_in_a_fresh_process(code) == "PASSIVE PASSIVE"
 
 
 def test_an_idle_machine_keeps_libgomps_default():
     code = (
-        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.1; w.other_warpnerf_commands = set; "
-        "print(w.choose(), os.environ.get('OMP_WAIT_POLICY'))"
+        "import os; from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.1; "
+        + ALONE
+        + "print(w.choose(), os.environ.get('OMP_WAIT_POLICY'))"
     )
     assert _policy_in_a_fresh_process(code) == "default None"
 
 
 def test_planned_busy_processes_count_as_busy():
     code = (
-        "from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.0; w.other_warpnerf_commands = set; "
-        "print(w.choose(planned_busy=1))"
+        "from warpnerf import wait_policy as w; w.busy_cores = lambda s=0: 0.0; "
+        + ALONE
+        + "print(w.choose(planned_busy=1))"
     )
     assert _policy_in_a_fresh_process(code) == "PASSIVE"
 

@@ -39,7 +39,9 @@ _HASH_GRID_AS_RECORDED = {
     ("representation", "field", "blob_outer_slope"): 1.0,
     ("regularisers", "lambda_entropy"): 1e-2,
 }
-RECORDED_WITH = {"dreamfusion-ngp": _HASH_GRID_AS_RECORDED}
+RECORDED_WITH = {
+    name: _HASH_GRID_AS_RECORDED for name in ("dreamfusion-ngp", "dreamfusion-nerfacto")
+}
 
 
 def cpu_signature() -> str:

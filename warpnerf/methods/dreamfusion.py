@@ -101,11 +101,16 @@ class DreamFusionConfig:
         """DreamFusion's changes to a run's config (``generation.defaults``) on the
         representations it was tuned on (docs/results.md): ``_tune_tensorf``,
         ``_tune_hash_grid``, ``_tune_gaussians``."""
-        from warpnerf.representations import GaussianSplatsConfig, NGPConfig, TensoRFConfig
+        from warpnerf.representations import (
+            GaussianSplatsConfig,
+            NerfactoConfig,
+            NGPConfig,
+            TensoRFConfig,
+        )
 
         if isinstance(config.representation, TensoRFConfig):
             return _tune_tensorf(config)
-        if isinstance(config.representation, NGPConfig):
+        if isinstance(config.representation, NGPConfig | NerfactoConfig):
             return _tune_hash_grid(config)
         if isinstance(config.representation, GaussianSplatsConfig):
             return _tune_gaussians(config)
@@ -127,10 +132,10 @@ def _tune_tensorf(config):
 
 
 def _tune_hash_grid(config):
-    """On the hash grid: 8 levels up to 128 cells and one hidden layer (a 32-pixel render
-    supervises nothing finer, and the finer levels grew haze that took the whole run to
-    carve), with TensoRF's entropy 100 and blob slope 0.4, which only the smaller field
-    took."""
+    """On the hash grid (ngp, nerfacto): 8 levels up to 128 cells and one hidden layer (a
+    32-pixel render supervises nothing finer, and the finer levels grew haze that took the
+    whole run to carve), with TensoRF's entropy 100 and blob slope 0.4, which only the
+    smaller field took."""
     rep = config.representation
     encoding = dataclasses.replace(rep.field.encoding, num_levels=8, max_resolution=128)
     field = dataclasses.replace(rep.field, encoding=encoding, layers=1, blob_outer_slope=0.4)
