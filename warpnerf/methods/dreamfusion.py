@@ -120,15 +120,20 @@ class DreamFusionConfig:
         return DreamFusion(self, prior)
 
 
+def _opaque_volume(config, rep_changes: dict, field_changes: dict):
+    """The run with entropy 100 and a blob falling at 0.4 of its slope beyond its radius (the
+    volumes' shared DreamFusion tune), plus a representation's own changes."""
+    rep = config.representation
+    field = dataclasses.replace(rep.field, blob_outer_slope=0.4, **field_changes)
+    rep = dataclasses.replace(rep, field=field, **rep_changes)
+    regs = dataclasses.replace(config.regularisers, lambda_entropy=100.0)
+    return dataclasses.replace(config, representation=rep, regularisers=regs)
+
+
 def _tune_tensorf(config):
     """On TensoRF: the factors at lr 0.02 with entropy 100 (the thin banana gains density) and
     a blob falling at 0.4 of its slope beyond its radius (the cone's base can grow)."""
-    rep = config.representation
-    rep = dataclasses.replace(
-        rep, lr=2e-2, field=dataclasses.replace(rep.field, blob_outer_slope=0.4)
-    )
-    regs = dataclasses.replace(config.regularisers, lambda_entropy=100.0)
-    return dataclasses.replace(config, representation=rep, regularisers=regs)
+    return _opaque_volume(config, {"lr": 2e-2}, {})
 
 
 def _tune_hash_grid(config):
@@ -136,13 +141,9 @@ def _tune_hash_grid(config):
     32-pixel render supervises nothing finer, and the finer levels grew haze that took the
     whole run to carve), with TensoRF's entropy 100 and blob slope 0.4, which only the
     smaller field took."""
-    rep = config.representation
-    encoding = dataclasses.replace(rep.field.encoding, num_levels=8, max_resolution=128)
-    field = dataclasses.replace(rep.field, encoding=encoding, layers=1, blob_outer_slope=0.4)
-    regs = dataclasses.replace(config.regularisers, lambda_entropy=100.0)
-    return dataclasses.replace(
-        config, representation=dataclasses.replace(rep, field=field), regularisers=regs
-    )
+    encoding = config.representation.field.encoding
+    encoding = dataclasses.replace(encoding, num_levels=8, max_resolution=128)
+    return _opaque_volume(config, {}, {"encoding": encoding, "layers": 1})
 
 
 def _tune_gaussians(config):
