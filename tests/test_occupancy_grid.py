@@ -219,3 +219,24 @@ def test_bad_input(device):
     with pytest.raises(TypeError, match="density"):
         ops.occupancy_binarize(density.double(), 0.5)
     assert int(grid.n_updates) == 0 and bool(grid.mask.all())
+
+
+def test_field_fraction_follows_the_field_where_the_mask_trails(device):
+    """A ball that shrinks to half its radius: the max-EMA mask keeps the old ball for many
+    updates, the field's fraction (fresh densities, per stratum of the mask) drops at once to
+    the new ball's share; before any update it is the mask's."""
+    res = 32
+    grid = OccupancyGrid(res, warmup_steps=1, evaluate_every=1).to(device)
+    assert grid.field_fraction == grid.occupied_fraction == 1.0
+    g = torch.Generator(device=device).manual_seed(5)
+    grid.update(0, ball(0.6), STEP, generator=g)
+    # the warm-up update evaluates every cell: the fraction is exact, and the mask's
+    assert grid.field_fraction == grid.occupied_fraction
+    small, readings = ball(0.3), []
+    for step in range(1, 9):
+        grid.update(step, small, STEP, generator=g)
+        readings.append(grid.field_fraction)
+    truth = 4 / 3 * torch.pi * 0.3**3 / 8  # of the box [-1, 1]^3
+    assert all(0.85 < r / truth < 1.15 for r in readings)
+    assert max(readings) / min(readings) < 1.05  # the occupied stratum is sampled densely
+    assert grid.occupied_fraction > 4 * grid.field_fraction  # the mask still holds the big ball

@@ -203,6 +203,7 @@ class Loop:
             if name != "sds":
                 record[f"loss_{name}"] = float(value.detach())
         record["occupied"] = task.representation.occupied_fraction
+        record["occupied_field"] = task.representation.field_fraction
         record.update(task.representation.log_fields())
         task.observe(record)
         # a hook that wrote into the record has its line logged whatever the step

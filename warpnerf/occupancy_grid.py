@@ -20,6 +20,16 @@ training steps, as Instant-NGP and nerfacc do: with ``evaluate_every = 1`` these
 uniformly plus R^3/4 drawn from the occupied cells (with replacement), deduplicated into a
 sorted list of distinct cells, so the EMA kernel never writes a cell twice. All randomness
 comes from the caller's ``torch.Generator``.
+
+The field's own occupied share (``field_fraction``): the max-EMA lets a cell the field has
+emptied stay occupied for many updates (a chosen cell loses 5 % of its density per update), so
+the mask trails a shrinking field. An update therefore also estimates what the field occupies
+now, from the fresh densities it evaluates anyway: per stratum of the mask before the update
+(occupied cells, empty cells), the share of its evaluated cells whose density passes the same
+threshold, weighted by the stratum's size. Within a stratum every cell is equally likely to be
+chosen, so each share is unbiased; the occupied stratum is sampled densely (the second draw),
+which makes the estimate about ten times less noisy than the uniform draw's alone
+(docs/results.md, "The field's own occupied share").
 """
 
 from __future__ import annotations
@@ -71,6 +81,8 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("mask", torch.ones(res, res, res, dtype=torch.uint8))
         self.register_buffer("n_updates", torch.zeros((), dtype=torch.int64))
         self.register_buffer("n_fallbacks", torch.zeros((), dtype=torch.int64))
+        # not a buffer, so checkpoints keep their keys; None until an update has measured it
+        self._field_fraction: float | None = None
 
     @property
     def resolution(self) -> int:
@@ -81,6 +93,14 @@ class OccupancyGrid(nn.Module):
     def occupied_fraction(self) -> float:
         """Fraction of cells marked occupied."""
         return float(self.mask.float().mean())
+
+    @property
+    def field_fraction(self) -> float:
+        """The share of cells the field occupied at the last update, estimated from the fresh
+        densities of its cells (module docstring); the mask's share before any update."""
+        if self._field_fraction is None:
+            return self.occupied_fraction
+        return self._field_fraction
 
     def choose_cells(self, step: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """The distinct, sorted flat cells [M] int32 an update at ``step`` evaluates."""
@@ -126,12 +146,26 @@ class OccupancyGrid(nn.Module):
         sigma = sigma.reshape(-1).to(torch.float32).contiguous()
         marching.occupancy_ema_update_(self.density, cells, sigma, self.decay)
         thresh = min(float(self.density.mean()), self.occ_threshold / step_size)
+        self._field_fraction = self._stratified_share(cells, sigma > thresh)
         mask = marching.occupancy_binarize(self.density, thresh).view(res, res, res)
         if not bool(mask.any()):
             mask.fill_(1)
             self.n_fallbacks += 1
         self.mask.copy_(mask)
         self.n_updates += 1
+
+    def _stratified_share(self, cells: torch.Tensor, fresh: torch.Tensor) -> float:
+        """The field's occupied share from ``fresh`` [M] (cell ``cells[i]`` passes the
+        threshold), per stratum of the current mask (module docstring)."""
+        before = self.mask.view(-1).bool()
+        sampled = before[cells.long()]
+        share = 0.0
+        for stratum in (True, False):
+            size = int(before.sum()) if stratum else before.numel() - int(before.sum())
+            hits = fresh[sampled == stratum]
+            if size and hits.numel():
+                share += size * float(hits.float().mean())
+        return share / before.numel()
 
     def update(
         self,

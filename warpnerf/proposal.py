@@ -242,6 +242,11 @@ class ProposalSampler(nn.Module):
         return float(self.occupied)
 
     @property
+    def field_fraction(self) -> float:
+        """``occupied_fraction``: the lattice is measured fresh at every update."""
+        return self.occupied_fraction
+
+    @property
     def anneal_exponent(self) -> float:
         """The exponent the proposal weights are raised to before drawing (module docstring)."""
         cfg = self.config

@@ -39,6 +39,9 @@ class Sampler(Protocol):
     """Where a ray's samples go: the occupancy grid (ngp, tensorf) or proposal networks."""
 
     occupied_fraction: float
+    #: The share the field itself occupies at the last update, without the sampler's memory
+    #: (the grid's max-EMA trails a shrinking field; the proposal lattice has none).
+    field_fraction: float
 
     def march(
         self, origins: torch.Tensor, directions: torch.Tensor, step_size: float, **kwargs
@@ -62,8 +65,11 @@ class Representation(Protocol):
     #: A number the adaptive max-t schedule watches settle (the occupancy grid's occupied
     #: fraction; for Gaussians the share of their budget in use).
     occupied_fraction: float
-    #: Whether ``occupied_fraction`` measures occupied space, so that the early stop may
-    #: read it as the geometry settling (False for Gaussians: their budget's share).
+    #: The share of space the geometry occupies now, measured without the sampler's memory
+    #: (``Sampler.field_fraction``): what the early stop watches settle.
+    field_fraction: float
+    #: Whether ``field_fraction`` measures occupied space, so that the early stop may read it
+    #: as the geometry settling (False for Gaussians: their budget's share).
     occupancy_is_geometry: bool
 
     def render_images(
@@ -294,8 +300,12 @@ class VolumeRepresentation:
         """The sampler's update after optimizer step ``step`` (grid EMA, proposal annealing)."""
         self.sampler.update(step, self.field.density, self.render_config.step_size, generator)
 
+    @property
+    def field_fraction(self) -> float:
+        return self.sampler.field_fraction
+
     def log_fields(self) -> dict:
-        """Nothing beyond the occupied fraction: a volume's size does not change."""
+        """Nothing beyond the occupied fractions: a volume's size does not change."""
         return {}
 
     def regularisers(self) -> list:

@@ -236,6 +236,11 @@ class Gaussians:
         """The share of the budget (``max_gaussians``) the Gaussians hold."""
         return self.count / self.model.config.max_gaussians
 
+    @property
+    def field_fraction(self) -> float:
+        """``occupied_fraction`` (no sampler remembers anything)."""
+        return self.occupied_fraction
+
     # ------------------------------------------------------------------ rendering
 
     def _splat(self, viewmats, focal, width, height, extra=None) -> GaussianRender:
