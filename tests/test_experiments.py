@@ -88,6 +88,17 @@ def test_plans_set_what_their_labels_say():
     assert cap["ngp-occupancy128-cube-s0"]["grid"]["resolution"] == 128
     ranks = cap["tensorf-ranks8-24-cube-s0"]["field"]
     assert (ranks["density_rank"], ranks["appearance_rank"]) == (8, 24)
+    conv = plan_runs("convergence", seeds=1, scenes=["cube"], backends=["ngp", "tensorf"])
+    kinds = {s.key: s.config["representation"]["kind"] for s in conv}
+    # the default representation keeps the keys of folders recorded before --backends
+    assert kinds == {
+        "dreamfusion-ngp-cube-s1000": "ngp",
+        "latent-nerf-ngp-cube-s1000": "ngp",
+        "dreamfusion-cube-s1000": "tensorf",
+        "latent-nerf-cube-s1000": "tensorf",
+    }
+    assert {s.labels["backend"] for s in conv} == {"ngp", "tensorf"}
+    assert all(s.config["run"]["stop"]["patience"] > 10**6 for s in conv)  # logged, no stop
 
 
 @pytest.mark.parametrize(
@@ -99,6 +110,9 @@ def test_plans_set_what_their_labels_say():
         ({"name": "methods", "scenes": ["teapot"]}, "scenes must be catalogue ids"),
         ({"name": "methods", "scenes": []}, "scenes must be catalogue ids"),
         ({"name": "schedules", "eval_every": 0}, "eval_every must be in"),
+        ({"name": "methods", "backends": ["ngp"]}, "backends applies only to"),
+        ({"name": "convergence", "backends": ["voxels"]}, "backends must be among"),
+        ({"name": "convergence", "backends": []}, "backends must be among"),
     ],
 )
 def test_plan_bad_input(kwargs, message):

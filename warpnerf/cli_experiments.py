@@ -23,6 +23,10 @@ def add_parser(commands) -> None:
     )
     exp.add_argument("--steps", type=int, help="steps per run (default: the method's)")
     exp.add_argument("--scenes", help="comma-separated catalogue ids (default: the experiment's)")
+    exp.add_argument(
+        "--backends",
+        help="comma-separated representations (convergence only; default: the default one)",
+    )
     exp.add_argument("--eval-every", type=int, help="score every K steps (convergence curves)")
     exp.add_argument(
         "--executor",
@@ -48,6 +52,11 @@ def add_parser(commands) -> None:
     )
 
 
+def _names(text: str | None) -> list[str] | None:
+    """A comma-separated flag's names (None when the flag was not given)."""
+    return None if text is None else [s.strip() for s in text.split(",") if s.strip()]
+
+
 def run(args: argparse.Namespace) -> int:
     from warpnerf.experiments import OWN_REPORTS, report_finished, run_experiment, write_gallery
 
@@ -57,9 +66,7 @@ def run(args: argparse.Namespace) -> int:
         if args.gallery:
             print(f"wrote {write_gallery(args.out)}")
         return 0
-    scenes = None
-    if args.scenes is not None:
-        scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    scenes, backends = _names(args.scenes), _names(args.backends)
     results = run_experiment(
         args.name,
         args.out,
@@ -73,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         cpus_per_task=args.cpus_per_task,
         progress=not args.quiet,
         split=args.split,
+        backends=backends,
     )
     file = OWN_REPORTS.get(args.name, ("table.md",))[0]
     print(f"{len(results)} runs; wrote {args.out}/{file}, results.json and charts")

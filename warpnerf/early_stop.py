@@ -22,6 +22,9 @@ from dataclasses import dataclass
 
 from warpnerf import _checks
 
+#: The logged field the stop watches.
+SIGNAL = "occupied"
+
 
 @dataclass(frozen=True)
 class StopConfig:
@@ -78,7 +81,7 @@ class EarlyStop:
         cfg = self.config
         if step % cfg.every:
             return False
-        self.history[step] = float(record["occupied"])
+        self.history[step] = float(record[SIGNAL])
         before = self.history.get(step - cfg.window)
         if before is not None:
             change = relative_change(self.history[step], before)

@@ -98,6 +98,9 @@ class Plan:
     scenes: tuple[str, ...]
     eval_every: int | None
     split: str = "evaluation"
+    backends: tuple[str, ...] = ()
+    """The representations of an experiment that takes them (``BACKEND_EXPERIMENTS``);
+    empty: the default one."""
 
     @property
     def seed_list(self) -> tuple[int, ...]:
@@ -198,11 +201,15 @@ def convergence_runs(plan: Plan) -> list[RunSpec]:
     logging = {("run", "early_stop"): True, ("run", "stop", "patience"): 10**9}
     specs = []
     for seed in plan.seed_list:
-        for scene in plan.scenes:
-            for method in methods.CONFIGS:
-                cfg = _config(scene, method, seed, plan.steps, representations.DEFAULT, logging)
-                labels = {"method": method, "scene": scene, "seed": seed}
-                specs.append(_spec(f"{method}-{scene}-s{seed}", labels, cfg, plan.eval_every))
+        for backend in plan.backends or (representations.DEFAULT,):
+            # the default representation's keys carry no backend (older folders resume)
+            tag = "" if backend == representations.DEFAULT else f"{backend}-"
+            for scene in plan.scenes:
+                for method in methods.CONFIGS:
+                    cfg = _config(scene, method, seed, plan.steps, backend, logging)
+                    labels = {"method": method, "backend": backend, "scene": scene, "seed": seed}
+                    key = f"{method}-{tag}{scene}-s{seed}"
+                    specs.append(_spec(key, labels, cfg, plan.eval_every))
     return specs
 
 
@@ -243,7 +250,11 @@ EXPERIMENTS: dict[str, tuple[Callable[[Plan], list[RunSpec]], Plan, tuple[str, .
     "defaults": (defaults_runs, Plan(1, None, PRIMITIVES + SEED_SCENES, None), ("method",)),
     "methods": (methods_runs, Plan(3, None, SEED_SCENES + PRIMITIVES, None), ("method", "backend")),
     "schedules": (schedules_runs, Plan(5, None, ("banana", "bluejay"), 100), ("schedule",)),
-    "convergence": (convergence_runs, Plan(1, None, PRIMITIVES + SEED_SCENES, 50), ("method",)),
+    "convergence": (
+        convergence_runs,
+        Plan(1, None, PRIMITIVES + SEED_SCENES, 50),
+        ("method", "backend"),
+    ),
     "capacity": (
         capacity_runs,
         Plan(1, None, ("cube", "pineapple", "frog", "bluejay"), None),
@@ -255,6 +266,8 @@ EXPERIMENTS: dict[str, tuple[Callable[[Plan], list[RunSpec]], Plan, tuple[str, .
         ("method", "representation", "schedule"),
     ),
 }
+#: The experiments that take ``--backends``.
+BACKEND_EXPERIMENTS = ("convergence",)
 #: Experiments with a report of their own: name -> (its file, the function that writes it, in
 #: place of ``report``'s table.md and charts).
 OWN_REPORTS: dict[str, tuple[str, Callable[[Sequence[dict], Path], dict]]] = {
@@ -270,9 +283,11 @@ def plan_runs(
     scenes: Sequence[str] | None = None,
     eval_every: int | None = None,
     split: str = "evaluation",
+    backends: Sequence[str] | None = None,
 ) -> list[RunSpec]:
     """The specs of experiment ``name`` (defaults from ``EXPERIMENTS``) on the seeds of
     ``split`` (``SPLITS``), checked up front."""
+    from warpnerf import representations
     from warpnerf.catalogue import load_catalogue
 
     if name not in EXPERIMENTS:
@@ -292,12 +307,22 @@ def plan_runs(
         unknown = [s for s in scenes if s not in known]
         if not scenes or unknown:
             raise ValueError(f"scenes must be catalogue ids {known}, got {list(scenes)}")
+    if backends is not None:
+        if name not in BACKEND_EXPERIMENTS:
+            raise ValueError(f"backends applies only to {BACKEND_EXPERIMENTS}, not to {name!r}")
+        backends = tuple(backends)
+        unknown = [b for b in backends if b not in representations.CONFIGS]
+        if not backends or unknown:
+            raise ValueError(
+                f"backends must be among {tuple(representations.CONFIGS)}, got {list(backends)}"
+            )
     plan = Plan(
         seeds if seeds is not None else default.seeds,
         steps if steps is not None else default.steps,
         scenes if scenes is not None else default.scenes,
         eval_every if eval_every is not None else default.eval_every,
         split,
+        backends or (),
     )
     return build(plan)
 
@@ -434,6 +459,7 @@ def run_experiment(
     cpus_per_task: int = 1,
     progress: bool = True,
     split: str = "evaluation",
+    backends: Sequence[str] | None = None,
 ) -> list[dict]:
     """Run (or resume) experiment ``name`` into ``out`` and write its report (module docstring).
 
@@ -455,7 +481,13 @@ def run_experiment(
     if workers is not None:
         _checks.check_int("workers", workers, low=1, high=4096)
     specs = plan_runs(
-        name, seeds=seeds, steps=steps, scenes=scenes, eval_every=eval_every, split=split
+        name,
+        seeds=seeds,
+        steps=steps,
+        scenes=scenes,
+        eval_every=eval_every,
+        split=split,
+        backends=backends,
     )
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -683,7 +715,8 @@ def summarise(results: Sequence[dict], group_by: Sequence[str]) -> list[dict]:
     the metrics and costs, the failure rate with its 95% interval, and the runs' count."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
-        groups.setdefault(tuple(r["labels"][k] for k in group_by), []).append(r)
+        # .get: runs recorded before a label existed (convergence's backend) group as None
+        groups.setdefault(tuple(r["labels"].get(k) for k in group_by), []).append(r)
     rows = []
     for key, runs in groups.items():
         row = dict(zip(group_by, key, strict=True))

@@ -8,6 +8,7 @@ at, and the IoU it would end with, can be read off these runs without training a
 
     python -m warpnerf.stop_tuning DIR [DIR ...]            # choose (tuning seeds)
     python -m warpnerf.stop_tuning --default DIR [DIR ...]  # the default on other runs
+    python -m warpnerf.stop_tuning --signal occupied DIR    # replay another logged signal
 
 The first prints every criterion's mean and worst IoU change against the full runs and the share
 of steps saved, and the criterion chosen: the most steps saved with a mean IoU loss of at most
@@ -24,7 +25,7 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from warpnerf.early_stop import StopConfig, relative_change
+from warpnerf.early_stop import SIGNAL, StopConfig, relative_change
 
 MEAN_LOSS = 0.005
 WORST_LOSS = 0.02
@@ -42,15 +43,23 @@ class Criterion:
     min_fraction: float
 
 
-def load_runs(folders: list[Path]) -> list[dict]:
-    """Per finished run: its key, steps, {logged step: occupied}, {step: IoU} and {step: every
-    metric of the curve}."""
+def load_runs(folders: list[Path], signal: str = SIGNAL) -> list[dict]:
+    """Per finished run: its key, steps, {logged step: the signal} (as "occupied"), {step: IoU}
+    and {step: every metric of the curve}.
+
+    Raises:
+        ValueError: a run that never logged ``signal`` (recorded before it existed).
+    """
     runs = []
     for folder in folders:
         for result_path in sorted(Path(folder).glob("runs/*/result.json")):
             result = json.loads(result_path.read_text())
             rows = [json.loads(line) for line in (result_path.parent / "metrics.jsonl").open()]
-            occupied = {r["step"]: r["occupied"] for r in rows if "occupied" in r}
+            occupied = {r["step"]: r[signal] for r in rows if signal in r}
+            if not occupied:
+                raise ValueError(
+                    f"{result_path.parent} logged no {signal!r}: replay it with --signal occupied"
+                )
             curve = {p["step"]: p["iou"] for p in result["curve"]}
             runs.append(
                 {
@@ -131,9 +140,21 @@ def _print_default(runs: list[dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
+    args = list(sys.argv[1:] if argv is None else argv)
     check_default = "--default" in args
-    runs = load_runs([Path(a) for a in args if a != "--default"])
+    signal = SIGNAL
+    if "--signal" in args:
+        at = args.index("--signal")
+        if at + 1 >= len(args):
+            print("--signal needs a logged field's name (e.g. occupied)", file=sys.stderr)
+            return 2
+        signal = args.pop(at + 1)
+        args.pop(at)
+    try:
+        runs = load_runs([Path(a) for a in args if a != "--default"], signal)
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
     if not runs:
         print("no finished runs with a curve", file=sys.stderr)
         return 2
