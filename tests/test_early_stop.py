@@ -38,6 +38,8 @@ def test_a_calm_run_stops_after_its_minimum_and_is_the_prefix_of_the_full_run(
     assert [r["loss"] for r in rows if r["step"] <= 8] == [r["loss"] for r in stopped]
     checks = [r for r in stopped if r["step"] in (4, 6, 8)]
     assert all(isinstance(r.get("occupied_change"), float) for r in checks)
+    # every row logs the grid's share and the field's own
+    assert all(0.0 < r["occupied_field"] <= 1.0 and "occupied" in r for r in stopped)
 
 
 def test_a_run_that_keeps_changing_runs_to_its_last_step(tmp_path, prior, one_torch_thread):
@@ -94,6 +96,26 @@ def test_the_criterion_replay_reads_stop_steps_and_iou_off_full_runs():
     assert row["saved"] == 1 - 500 / 1200 and abs(row["mean_delta"] - 0.01) < 1e-12
     best, rows = choose([run])
     assert best["saved"] == max(r["saved"] for r in rows if r["worst_delta"] >= -0.02)
+
+
+def test_the_replay_reads_the_signal_the_stop_watches(tmp_path, capsys):
+    from warpnerf.early_stop import SIGNAL
+    from warpnerf.stop_tuning import load_runs, main
+
+    folder = tmp_path / "runs" / "r"
+    folder.mkdir(parents=True)
+    result = {"key": "r", "steps": 100, "curve": [{"step": 100, "iou": 0.9, "psnr": 20.0}]}
+    (folder / "result.json").write_text(json.dumps(result))
+    rows = [{"step": s, "occupied": 0.2, "other": 0.1 * s} for s in (50, 100)]
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert load_runs([tmp_path], "other")[0]["occupied"] == {50: 5.0, 100: 10.0}
+    assert load_runs([tmp_path], "occupied")[0]["occupied"] == {50: 0.2, 100: 0.2}
+    if SIGNAL not in rows[0]:
+        with pytest.raises(ValueError, match=f"logged no '{SIGNAL}'"):
+            load_runs([tmp_path])
+    assert main(["--signal", "missing", str(tmp_path)]) == 2
+    assert "logged no 'missing'" in capsys.readouterr().err
+    assert main(["--default", "--signal", "other", str(tmp_path)]) == 0
 
 
 def test_the_stop_is_on_by_default_except_on_gaussians(prior):

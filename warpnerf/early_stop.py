@@ -1,11 +1,13 @@
 """Stop a run when its geometry has stopped changing (``--early-stop``; ``--steps`` is the bound).
 
-The signal is the representation's ``occupied_fraction`` (the occupancy grid's occupied share
-for ``ngp`` and ``tensorf``, the proposal lattice's for ``nerfacto``, the share of the budget the
-Gaussians hold), which every step already measures and which moves smoothly where the renders
-do not: SDS redraws the noise each step, so renders keep changing by about 1 % between checks
-long after the shape has settled (docs/results.md, "The early stop"). Every ``every`` steps the
-hook compares the fraction with its value ``window`` steps before:
+The signal is the representation's ``field_fraction``, logged as ``occupied_field``: the share
+of space the field occupies at the sampler's last update (for ``ngp`` and ``tensorf`` estimated
+from the occupancy grid's fresh densities, not its mask, whose max-EMA trails a field that is
+still being carved; for ``nerfacto`` the proposal lattice's share). Every step already measures
+it, and it moves smoothly where the renders do not: SDS redraws the noise each step, so renders
+keep changing by about 1 % between checks long after the shape has settled (docs/results.md,
+"The early stop"). Every ``every`` steps the hook compares the fraction with its value
+``window`` steps before:
 ``change = |occupied - occupied_before| / occupied``. The run stops once the change has stayed
 below ``tolerance`` for ``patience`` checks in a row, not before fraction ``min_fraction`` of
 ``--steps``, and only once the max-t schedule has reached the value it ends the run with (a
@@ -22,8 +24,8 @@ from dataclasses import dataclass
 
 from warpnerf import _checks
 
-#: The logged field the stop watches.
-SIGNAL = "occupied"
+#: The logged field the stop watches: the representation's ``field_fraction``.
+SIGNAL = "occupied_field"
 
 
 @dataclass(frozen=True)
@@ -90,8 +92,8 @@ class EarlyStop:
         self.history = {s: v for s, v in self.history.items() if s > step - cfg.window}
         if self.enabled and self._done(step):
             self.run.stop_reason = (
-                f"converged: the occupied fraction changed by less than {cfg.tolerance:g} "
-                f"over {cfg.window} steps at {self.calm} checks in a row"
+                f"converged: the field's occupied fraction changed by less than "
+                f"{cfg.tolerance:g} over {cfg.window} steps at {self.calm} checks in a row"
             )
         return True
 
