@@ -29,7 +29,7 @@ now, from the fresh densities it evaluates anyway: per stratum of the mask befor
 threshold, weighted by the stratum's size. Within a stratum every cell is equally likely to be
 chosen, so each share is unbiased; the occupied stratum is sampled densely (the second draw),
 which makes the estimate about ten times less noisy than the uniform draw's alone
-(docs/results.md, "The field's own occupied share").
+(docs/results.md, "The early stop").
 """
 
 from __future__ import annotations
@@ -158,10 +158,9 @@ class OccupancyGrid(nn.Module):
         """The field's occupied share from ``fresh`` [M] (cell ``cells[i]`` passes the
         threshold), per stratum of the current mask (module docstring)."""
         before = self.mask.view(-1).bool()
-        sampled = before[cells.long()]
+        sampled, occupied = before[cells.long()], int(before.sum())
         share = 0.0
-        for stratum in (True, False):
-            size = int(before.sum()) if stratum else before.numel() - int(before.sum())
+        for stratum, size in ((True, occupied), (False, before.numel() - occupied)):
             hits = fresh[sampled == stratum]
             if size and hits.numel():
                 share += size * float(hits.float().mean())
