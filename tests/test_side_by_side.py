@@ -1,4 +1,5 @@
-"""docs/scripts/side_by_side.py: finished runs are tabulated, not run again; bad input is refused."""
+"""docs/scripts/side_by_side.py: finished runs are tabulated, not run again; bad input is
+refused."""
 
 import importlib.util
 import json
@@ -28,7 +29,8 @@ def test_finished_runs_are_tabulated_with_their_ratio(tmp_path, capsys):
     (old / "warpnerf").mkdir(parents=True)
     (old / "warpnerf" / "__init__.py").write_text("")
     out = tmp_path / "runs"
-    for method, (w_old, w_new) in {"dreamfusion": (300.0, 90.0), "latent-nerf": (140.0, 70.0)}.items():
+    walls = {"dreamfusion": (300.0, 90.0), "latent-nerf": (140.0, 70.0)}
+    for method, (w_old, w_new) in walls.items():
         _finished(sbs.run_dir(out, "old", method, "a red cube", 7), w_old, 1200, 0.93)
         _finished(sbs.run_dir(out, "new", method, "a red cube", 7), w_new, 600, 0.92)
     assert sbs.main(["--old", str(old), "--out", str(out), "--seed", "7", "a red cube"]) == 0
