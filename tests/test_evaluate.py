@@ -44,6 +44,7 @@ def test_ground_truth_scores_perfectly_against_itself(frog_gt):
     m = score_views(FROG, frog_gt.rgb, frog_gt.opacity, frog_gt.albedo, gt=frog_gt)
     assert m["iou"] == 1.0 and m["psnr"] == pytest.approx(100.0, abs=1e-9)
     assert m["floater"] == 0.0 and m["janus"] == 0.0 and m["albedo_error"] == 0.0
+    assert m["saturation"] is not None
     assert m["per_view"]["azimuth"] == list(EVALUATION_AZIMUTHS)
     assert m["per_view"]["janus"] == [None, None, None, 0.0, 0.0, 0.0, None, None]
     assert json.loads(json.dumps(m)) == m
@@ -192,3 +193,35 @@ def test_default_ground_truth_is_the_protocol(frog_gt):
     assert m["iou"] == 1.0 and m["janus"] == 0.0
     with pytest.raises(ValueError, match=r"rgb must have shape \[8, 64, 64, 3\]"):
         score_views(FROG, torch.ones(8, 32, 32, 3), torch.zeros(8, 32, 32))
+
+
+def _on_white(colour: torch.Tensor, opacity: torch.Tensor) -> torch.Tensor:
+    alpha = opacity[..., None]
+    return colour * alpha + (1.0 - alpha)
+
+
+def test_saturation_ratio_of_the_truth_and_of_its_shading_is_one(frog_gt):
+    op = frog_gt.opacity
+    m = score_views(FROG, frog_gt.rgb, op, _on_white(frog_gt.albedo, op), gt=frog_gt)
+    np.testing.assert_allclose(m["per_view"]["saturation"], 1.0, rtol=1e-6)
+    # without albedo the shaded RGB is measured: a per-pixel grey factor leaves it unchanged
+    shade = torch.rand(op.shape, generator=torch.Generator().manual_seed(1)) * 0.7 + 0.3
+    shaded = _on_white(frog_gt.albedo * shade[..., None], op)
+    m = score_views(FROG, shaded, op, gt=frog_gt)
+    np.testing.assert_allclose(m["per_view"]["saturation"], 1.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("k", [0.0, 0.5])
+def test_saturation_ratio_of_a_desaturated_albedo_is_its_factor(frog_gt, k):
+    # c' = max - k (max - c) keeps each pixel's max and scales (max - min) by k: saturation x k
+    albedo = frog_gt.albedo.double()
+    hi = albedo.amax(-1, keepdim=True)
+    faded = _on_white(hi - k * (hi - albedo), frog_gt.opacity.double())
+    m = score_views(FROG, frog_gt.rgb, frog_gt.opacity, faded, gt=frog_gt)
+    np.testing.assert_allclose(m["per_view"]["saturation"], k, atol=1e-6)
+    assert m["saturation"] == pytest.approx(k, abs=1e-6)
+
+
+def test_saturation_ratio_without_common_foreground_is_none(frog_gt):
+    m = score_views(FROG, torch.ones(8, 64, 64, 3), torch.zeros(8, 64, 64), gt=frog_gt)
+    assert m["saturation"] is None and m["per_view"]["saturation"] == [None] * 8

@@ -152,6 +152,7 @@ def cell(runs: Sequence[dict]) -> dict:
     return {
         "runs": len(runs),
         **{k: mean(k) for k in ("iou", "psnr", "floater")},
+        "saturation": stats.mean_ci(r["metrics"].get("saturation") for r in runs),
         "failure": stats.proportion(sum(bool(r["failed"]) for r in runs), len(runs)),
         "janus": stats.proportion(sum(map(is_janus, scored)), len(scored)),
         **{k: mean(k, False) for k in ("wall_time_s", "s_per_step", "parameters")},
@@ -225,6 +226,7 @@ CELL_HEAD = (
     "failures (95% CI)",
     "Janus runs (95% CI)",
     "floater (95% CI)",
+    "saturation (95% CI)",
     "wall s",
     "s/step",
     "parameters",
@@ -241,6 +243,7 @@ def _cell_row(name: str, runs: Sequence[dict]) -> list[str]:
         _rate(c["failure"]),
         _rate(c["janus"]),
         _ci(c["floater"]),
+        _ci(c["saturation"], 2),
         _mean(c["wall_time_s"], 0),
         _mean(c["s_per_step"]),
         _mean(c["parameters"], 0, thousands=True),

@@ -17,6 +17,12 @@ Protocol (shared/benchmark/README.md, "Evaluation protocol"), with the choices i
   from the ground-truth mask. "Within 2 pixels" is the Euclidean disk: pixel centres at
   distance <= 2 of a mask pixel's centre (a 13-pixel disk, not the 5x5 square; see
   ``dilate_mask``). A view with no pixel that far scores 0.
+- Saturation ratio per view: the mean HSV saturation ``(max - min) / max`` of the model's colour
+  over the pixels foreground in both masks, divided by the ground-truth albedo's over the same
+  pixels (1 is the truth's, > 1 over-saturated). The model's colour is its albedo when given,
+  else its shaded RGB (the Lambertian scales a pixel's channels alike, so their saturation is
+  the albedo's), first un-composited from the white background by its opacity. A view without
+  such pixels, or whose truth there is grey, has ``None``.
 - Janus score (scenes with ``symmetric == False`` only): over the back views (azimuth wrapped to
   [-180, 180) with |az| >= 135; 135, 180 and 225 of the default 8), the fraction whose predicted
   RGB has a strictly smaller MSE to the ground truth at the opposite azimuth (az + 180, same
@@ -139,9 +145,10 @@ def score_views(
 
     Returns:
         A JSON-serialisable dict: ``scene`` (id), ``iou``, ``psnr``, ``floater`` (means over
-        views), ``janus`` (float or None), ``albedo_error`` (float or None) and ``per_view``:
-        lists over the N views of ``azimuth``, ``iou``, ``psnr``, ``floater``, ``albedo_error``
-        (None entries without albedo or GT mask) and ``janus`` (1.0 / 0.0 for back views of
+        views), ``janus`` (float or None), ``albedo_error`` (float or None), ``saturation``
+        (float or None) and ``per_view``: lists over the N views of ``azimuth``, ``iou``,
+        ``psnr``, ``floater``, ``albedo_error`` (None entries without albedo or GT mask),
+        ``saturation`` and ``janus`` (1.0 / 0.0 for back views of
         non-symmetric scenes, None elsewhere).
     """
     if not isinstance(scene, Scene):
@@ -167,6 +174,7 @@ def score_views(
         "psnr": _psnr(rgb, gt_rgb),
         "floater": _floater(opacity, gt_mask),
         "albedo_error": [None] * n if albedo is None else _albedo_error(albedo, gt_albedo, gt_mask),
+        "saturation": _saturation(rgb if albedo is None else albedo, opacity, gt_albedo, gt_mask),
         "janus": [None] * n if scene.symmetric else _janus_flags(rgb, gt_rgb, gt.cameras),
     }
     return {
@@ -176,6 +184,7 @@ def score_views(
         "floater": _mean(per_view["floater"]),
         "janus": _mean(per_view["janus"]),
         "albedo_error": _mean(per_view["albedo_error"]),
+        "saturation": _mean(per_view["saturation"]),
         "per_view": per_view,
     }
 
@@ -245,6 +254,26 @@ def _albedo_error(
     count = gt_mask.sum(dim=(1, 2))
     total = (error * gt_mask).sum(dim=(1, 2))
     return [None if int(c) == 0 else float(t) / int(c) for t, c in zip(total, count, strict=True)]
+
+
+def hsv_saturation(rgb: torch.Tensor) -> torch.Tensor:
+    """[...] the HSV saturation ``(max - min) / max`` of ``rgb`` [..., 3] (0 where black)."""
+    hi, lo = rgb.amax(-1), rgb.amin(-1)
+    return torch.where(hi > 1e-6, (hi - lo) / hi.clamp_min(1e-6), torch.zeros_like(hi))
+
+
+def _saturation(
+    colour: torch.Tensor, opacity: torch.Tensor, gt_albedo: torch.Tensor, gt_mask: torch.Tensor
+) -> list[float | None]:
+    both = (opacity > MASK_THRESHOLD) & gt_mask
+    alpha = opacity[..., None].clamp_min(1e-3)
+    ours = hsv_saturation(((colour - (1.0 - alpha)) / alpha).clamp(0.0, 1.0))
+    truth = hsv_saturation(gt_albedo)
+    ratios: list[float | None] = []
+    for k in range(len(both)):
+        t = float(truth[k][both[k]].mean()) if bool(both[k].any()) else 0.0
+        ratios.append(float(ours[k][both[k]].mean()) / t if t > 1e-6 else None)
+    return ratios
 
 
 def _wrap(azimuth: float) -> float:

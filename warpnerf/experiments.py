@@ -245,6 +245,18 @@ def _answers_report(results: Sequence[dict], out: Path) -> dict:
     return answers.report(results, out)
 
 
+def _distillation_runs(plan: Plan) -> list[RunSpec]:
+    from warpnerf import distillation_experiment
+
+    return distillation_experiment.distillation_runs(plan)
+
+
+def _distillation_report(results: Sequence[dict], out: Path) -> dict:
+    from warpnerf import distillation_experiment
+
+    return distillation_experiment.report(results, out)
+
+
 #: name -> (build the specs, default plan, the labels that group runs in tables and charts)
 EXPERIMENTS: dict[str, tuple[Callable[[Plan], list[RunSpec]], Plan, tuple[str, ...]]] = {
     "defaults": (defaults_runs, Plan(1, None, PRIMITIVES + SEED_SCENES, None), ("method",)),
@@ -265,6 +277,11 @@ EXPERIMENTS: dict[str, tuple[Callable[[Plan], list[RunSpec]], Plan, tuple[str, .
         Plan(3, None, PRIMITIVES + SEED_SCENES, None),
         ("method", "representation", "schedule"),
     ),
+    "distillation": (
+        _distillation_runs,
+        Plan(3, None, PRIMITIVES + SEED_SCENES, None),
+        ("method", "distillation"),
+    ),
 }
 #: The experiments that take ``--backends``.
 BACKEND_EXPERIMENTS = ("convergence",)
@@ -272,6 +289,7 @@ BACKEND_EXPERIMENTS = ("convergence",)
 #: place of ``report``'s table.md and charts).
 OWN_REPORTS: dict[str, tuple[str, Callable[[Sequence[dict], Path], dict]]] = {
     "answers": ("answers.md", _answers_report),
+    "distillation": ("distillation.md", _distillation_report),
 }
 
 
@@ -434,7 +452,8 @@ def _where() -> dict:
 
 
 def _headline(metrics: dict) -> dict:
-    return {k: metrics.get(k) for k in ("iou", "psnr", "janus", "floater", "albedo_error")}
+    keys = ("iou", "psnr", "janus", "floater", "albedo_error", "saturation")
+    return {k: metrics.get(k) for k in keys}
 
 
 # --------------------------------------------------------------------------- the experiment
@@ -1051,11 +1070,9 @@ def write_gallery(
 def saturation(rgb, mask):
     """Mean HSV saturation ``(max - min) / max`` of ``rgb`` [..., 3] over ``mask`` [...] (bool);
     None when the mask is empty."""
-    import torch
+    from warpnerf.evaluate import hsv_saturation
 
-    hi, lo = rgb.amax(-1), rgb.amin(-1)
-    s = torch.where(hi > 1e-6, (hi - lo) / hi.clamp_min(1e-6), torch.zeros_like(hi))
-    return float(s[mask].mean()) if bool(mask.any()) else None
+    return float(hsv_saturation(rgb)[mask].mean()) if bool(mask.any()) else None
 
 
 def colour_report(out: str | Path) -> list[dict]:
