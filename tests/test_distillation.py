@@ -606,3 +606,15 @@ def test_gradient_rejects_bad_arguments(unet_prior, name):
         args = {"latents": z, "text_embeddings": text, "t": t, "noise": eps, **changes}
         with pytest.raises(error, match=match):
             d.gradient(**args)
+
+
+def test_the_bench_counts_each_variants_unet_passes():
+    from warpnerf.bench.distillation import cases
+
+    rows = {r["name"]: r for r in cases(reps=1)}
+    passes = {name: (r["calls"], r["rows"]) for name, r in rows.items()}
+    # one guided call of 2 x (conditional, unconditional); VSD adds phi's 2 rows
+    assert passes["sds"] == passes["csd"] == passes["nfsd"] == (1, 4)
+    assert passes["vsd"] == (2, 6) and passes["vsd update"] == (1, 2)
+    assert passes["ism t=[700, 900]"][0] > passes["ism t=[250, 450]"][0] > 1  # longer inversion
+    assert all(r["ms"] > 0 for r in rows.values())

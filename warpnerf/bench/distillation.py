@@ -29,6 +29,19 @@ def _count(module: torch.nn.Module, tally: dict) -> None:
     module.register_forward_pre_hook(hook, with_kwargs=True)
 
 
+def _count_predictions(prior, tally: dict) -> None:
+    """Count the prior's ``predict_noise`` calls and rows in ``tally`` (an instance wrapper:
+    ``predict_noise_cfg`` and the variants all go through it)."""
+    predict = prior.predict_noise
+
+    def counted(noisy_latents, t, text_embeddings):
+        tally["calls"] += 1
+        tally["rows"] += noisy_latents.shape[0]
+        return predict(noisy_latents, t, text_embeddings)
+
+    prior.predict_noise = counted
+
+
 def cases(reps: int) -> list[dict]:
     """One row per case: name, t, U-Net calls and rows per call, median ms."""
     from warpnerf.cameras import Cameras
@@ -42,8 +55,8 @@ def cases(reps: int) -> list[dict]:
     cameras = Cameras([0.0, 180.0], 15.0, 2.3, 45.0)
     variants = {name: make_distillation(name, prior) for name in ("sds", "csd", "nfsd", "vsd")}
     tally = {"calls": 0, "rows": 0}
-    for module in (prior.unet, variants["vsd"].phi):  # after the copy: deepcopy copies hooks
-        _count(module, tally)
+    _count(variants["vsd"].phi, tally)
+    _count_predictions(prior, tally)  # the prior's UNet runs as a trace, so no module hook
     runs: dict[str, tuple[list[int], Callable[[], object]]] = {}
     t = torch.tensor([300, 700])
     for name, d in variants.items():
