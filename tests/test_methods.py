@@ -113,6 +113,36 @@ def test_latent_render_applies_the_gain_over_the_white_latent(prior):
     assert not torch.allclose(gained, linear, atol=1e-3)
 
 
+@pytest.mark.parametrize("factor", [2, 3])
+def test_supersampled_latents_are_the_block_means_of_the_finer_blend(prior, factor):
+    rep = tiny_config("latent-nerf", "tensorf").representation
+    rep = rep.build(LatentHead(prior.latent_channels), torch.Generator().manual_seed(0))
+    cams, side = evaluation_cameras()[:2], prior.latent_size
+    white = blend.white_latent(prior)
+    config = LatentNeRFConfig(supersample=factor)
+    with torch.no_grad():
+        latents, out = latent_render(rep, cams, prior, config, background=white)
+        fine = rep.render_images(cams, resolution=side * factor,
+                                 background=blend.per_ray_background(
+                                     white.repeat_interleave(factor, 0)
+                                     .repeat_interleave(factor, 1), 2))  # fmt: skip
+    assert latents.shape == (2, prior.latent_channels, side, side)
+    assert out.opacity.shape == (2, side * factor, side * factor)
+    bg = white.repeat_interleave(factor, 0).repeat_interleave(factor, 1)
+    blended = blend.gain_opacity(fine.image, fine.opacity, bg, config.latent_opacity_gain)
+    # the block mean by hand: each latent pixel averages its factor x factor fine pixels
+    c = prior.latent_channels
+    blocks = blended.reshape(2, side, factor, side, factor, c).mean(dim=(2, 4))
+    torch.testing.assert_close(latents, blocks.permute(0, 3, 1, 2), atol=1e-6, rtol=1e-5)
+
+
+def test_supersample_is_checked():
+    with pytest.raises(ValueError, match="supersample"):
+        LatentNeRFConfig(supersample=0)
+    with pytest.raises(ValueError, match="supersample 2 needs latent_background 'white'"):
+        LatentNeRFConfig(supersample=2, latent_background="encoded")
+
+
 def test_encoded_background_swaps_only_what_is_empty(prior):
     g = torch.Generator().manual_seed(0)
     white = blend.white_latent(prior)[None]  # [1, 16, 16, C]

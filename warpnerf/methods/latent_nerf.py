@@ -57,6 +57,10 @@ class LatentNeRFConfig:
     (``warpnerf.size_hold``; on by default on TensoRF, whose density is separate)."""
     hold: SizeHoldConfig = field(default_factory=SizeHoldConfig)
     """The size hold's checks and target."""
+    supersample: int = 1
+    """Render the latents at this many times the prior's latent side and average each block
+    (more rays per latent pixel: antialiased edges, and more pixels per Gaussian for their
+    density control); 1: one ray per latent pixel. Needs the white background."""
 
     def __post_init__(self) -> None:
         _checks.check_float("guidance", self.guidance, low=0.0)
@@ -72,6 +76,12 @@ class LatentNeRFConfig:
             raise TypeError(f"size_hold must be a bool, got {self.size_hold!r}")
         if not isinstance(self.hold, SizeHoldConfig):
             raise TypeError(f"hold must be a SizeHoldConfig, got {type(self.hold).__name__}")
+        _checks.check_int("supersample", self.supersample, low=1, high=8)
+        if self.supersample > 1 and self.latent_background != "white":
+            raise ValueError(
+                f"supersample {self.supersample} needs latent_background 'white', "
+                f"got {self.latent_background!r}"
+            )
         if self.encoded_from and self.latent_background != "encoded":
             raise ValueError(
                 f"encoded_from needs latent_background 'encoded', got {self.latent_background!r}"
@@ -113,13 +123,20 @@ def latent_render(
     the VAE's own background. Returns latents [B, C, h, w] and the render (whose ``opacity`` is
     the field's own)."""
     side = prior.latent_size if side is None else side
+    factor = config.supersample
+    if factor > 1 and background.dim() == 3:  # each latent pixel's background under its block
+        background = background.repeat_interleave(factor, 0).repeat_interleave(factor, 1)
+    fine = side * factor
     out = representation.render_images(
-        cameras, resolution=side, background=per_ray_background(background, len(cameras))
+        cameras, resolution=fine, background=per_ray_background(background, len(cameras))
     )
-    bg = background.reshape(-1, background.shape[-1]).expand(side * side, -1)
-    bg = bg.reshape(1, side, side, -1)
+    bg = background.reshape(-1, background.shape[-1]).expand(fine * fine, -1)
+    bg = bg.reshape(1, fine, fine, -1)
     gain = config.latent_opacity_gain
     image = gain_opacity(out.image, out.opacity, bg, gain)
+    if factor > 1:  # the mean of each factor x factor block: [N, side, side, C]
+        pooled = torch.nn.functional.avg_pool2d(image.permute(0, 3, 1, 2), factor)
+        return pooled, out
     if encoded:
         image = encoded_background(prior, image, out.opacity, bg, gain)
     return image.permute(0, 3, 1, 2), out
