@@ -73,7 +73,8 @@ def _fit_config(scene: str, rep: str, seed: int, steps: int | None, overrides=No
     return FitConfig.defaults(scene, rep, {**values, **(overrides or {})})
 
 
-def _fit(plan: Plan, scene: str, rep: str, seed: int) -> RunSpec:
+def fit_spec(plan: Plan, scene: str, rep: str, seed: int) -> RunSpec:
+    """The direct fit of ``rep`` to ``scene``'s ground truth at ``seed`` (the fit's defaults)."""
     labels = {
         "method": FIT,
         "representation": rep,
@@ -109,7 +110,7 @@ def answers_runs(plan: Plan) -> list[RunSpec]:
                     for name in SCHEDULES
                 ]
         if i == 0:
-            specs += [_fit(plan, scene, rep, seed) for scene in plan.scenes for rep in reps]
+            specs += [fit_spec(plan, scene, rep, seed) for scene in plan.scenes for rep in reps]
     return unique(specs)
 
 
@@ -301,7 +302,7 @@ HOW_TO_READ = (
 )
 
 
-def _section(title: str, cells: dict[str, list[dict]], what: str, baseline: str) -> list[str]:
+def section(title: str, cells: dict[str, list[dict]], what: str, baseline: str) -> list[str]:
     """A cells table and its paired comparisons against ``baseline``."""
     runs = [r for rs in cells.values() for r in rs]
     text = [f"\n## {title}\n\n", seeds_line(runs) + "\n\n", cells_table(cells, what)]
@@ -352,11 +353,11 @@ def markdown(results: Sequence[dict]) -> str:
         reps = representation_cells(results, method)
         if reps:
             title = f"Representations, {method} (each at its defaults)"
-            text += _section(title, reps, "representation", default)
+            text += section(title, reps, "representation", default)
         schedules = schedule_cells(results, method)
         if schedules:
             title = f"Max-t schedules, {method} on {default}"
-            text += _section(title, schedules, "schedule", BASELINE_SCHEDULE)
+            text += section(title, schedules, "schedule", BASELINE_SCHEDULE)
     text += fit_section(results)
     return "".join(text)
 

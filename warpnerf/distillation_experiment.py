@@ -62,7 +62,7 @@ def _generation(plan: Plan, scene: str, method: str, variant: str, seed: int) ->
 
 def _fit(plan: Plan, scene: str, seed: int) -> RunSpec:
     rep = representations.DEFAULT
-    spec = answers._fit(plan, scene, rep, seed)
+    spec = answers.fit_spec(plan, scene, rep, seed)
     return RunSpec(spec.key, {**spec.labels, "distillation": None}, spec.config)
 
 
@@ -106,7 +106,7 @@ def markdown(results: Sequence[dict]) -> str:
         cells = variant_cells(results, method)
         if cells:
             title = f"{method} on {representations.DEFAULT}"
-            text += answers._section(title, cells, "distillation", default_variant(method))
+            text += answers.section(title, cells, "distillation", default_variant(method))
     text += answers.fit_section(results)
     return "".join(text)
 
