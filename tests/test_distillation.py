@@ -618,3 +618,24 @@ def test_the_bench_counts_each_variants_unet_passes():
     assert passes["vsd"] == (2, 6) and passes["vsd update"] == (1, 2)
     assert passes["ism t=[700, 900]"][0] > passes["ism t=[250, 450]"][0] > 1  # longer inversion
     assert all(r["ms"] > 0 for r in rows.values())
+
+
+def test_vsd_update_every_trains_phi_at_those_steps_of_a_run(prior):
+    from tiny import tiny_config
+
+    from warpnerf.generation import Generation
+    from warpnerf.loop import Loop
+
+    assert [make_distillation("vsd", prior, update_every=3).updates_at(s) for s in range(5)] == [
+        True, False, False, True, False,
+    ]  # fmt: skip
+    assert not make_distillation("sds", prior).updates_at(0)
+    overrides = {("distillation",): VSDOptions(update_every=2), ("run", "steps"): 4}
+    run = Generation(tiny_config("latent-nerf", "tensorf", overrides), prior)
+    phi = run.guide.distillation.phi
+    before = [p.detach().clone() for p in phi.parameters() if p.requires_grad]
+    loop = Loop(run, lambda row: None, log_every=1, checkpoint_every=10**9, progress=False)
+    records = [loop.step() for _ in range(2)]
+    assert ["loss_phi" in r for r in records] == [True, False]  # steps 0 and 1
+    after = [p for p in phi.parameters() if p.requires_grad]
+    assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))

@@ -69,10 +69,10 @@ class Guide:
             cameras=cameras,
         )
 
-    def update(self, latents, words: list[str], cameras, generator) -> float | None:
-        """One step of a trainable variant on the detached ``latents`` (VSD's phi); its loss,
-        or None for the others."""
-        if not self.distillation.trainable:
+    def update(self, latents, words: list[str], cameras, generator, step: int) -> float | None:
+        """At run step ``step``, one step of a trainable variant on the detached ``latents``
+        (VSD's phi, at the steps its options pick); its loss, or None when there is none."""
+        if not self.distillation.updates_at(step):
             return None
         text = torch.cat([self.embedding(w) for w in words])
         return self.distillation.update(
@@ -119,7 +119,7 @@ def sds_step(
     )
     result = guide.gradient(out.latents, words, t, generator, cameras)
     losses = {"sds": sds.sds_loss(out.latents, result.grad) / b}
-    phi_loss = guide.update(out.latents, words, cameras, generator)
+    phi_loss = guide.update(out.latents, words, cameras, generator, step)
     for regulariser in regularisers:
         value = regulariser(out.render, step, steps)
         if value is not None:

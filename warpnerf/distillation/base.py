@@ -99,6 +99,11 @@ class Distillation(ABC):
         """The trainable parameters (none unless ``trainable``)."""
         return []
 
+    def updates_at(self, step: int) -> bool:
+        """Whether the trainer calls ``update`` at run step ``step`` (trainable variants: every
+        step unless their options say otherwise)."""
+        return self.trainable
+
     def update(
         self,
         latents: torch.Tensor,

@@ -56,6 +56,9 @@ class VSDOptions:
     """Probability that an update row trains phi without its camera (zero features)."""
     seed: int = 0
     """Seeds phi's initial camera-MLP and adapter weights."""
+    update_every: int = 1
+    """phi takes its AdamW step at every this many run steps (1: each step, as ProlificDreamer;
+    k: about 1/k of the update's cost, with phi fitted to fewer of the renders)."""
 
     def __post_init__(self) -> None:
         check_common_options(self)
@@ -66,6 +69,7 @@ class VSDOptions:
         check_float("weight_decay", self.weight_decay, low=0.0)
         check_float("camera_dropout", self.camera_dropout, low=0.0, high=1.0)
         check_int("seed", self.seed, low=0)
+        check_int("update_every", self.update_every, low=1)
 
 
 def camera_features(
@@ -145,6 +149,9 @@ class VariationalScoreDistillation(Distillation):
 
     def parameters(self) -> list[torch.nn.Parameter]:
         return [p for p in self.phi.parameters() if p.requires_grad]
+
+    def updates_at(self, step: int) -> bool:
+        return step % self.options.update_every == 0
 
     def phi_output(
         self,
