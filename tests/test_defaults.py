@@ -90,7 +90,7 @@ def test_hash_grid_field_per_pair(method, representation):
     assert (field.hidden, field.layers) == (64, 1 if small else 2)
 
 
-@pytest.mark.parametrize("representation", ["ngp", "nerfacto", "tensorf"])
+@pytest.mark.parametrize("representation", ["ngp", "nerfacto", "tensorf", "gaussians"])
 def test_latent_nerf_blend_background_and_size_hold(representation):
     """Section 6: the embedded VAE's gain is 2 (``test_the_embedded_vae_blends_with_gain_two``);
     section 7: the white background (encoded grows nothing but costs 1.45x the step); sections
@@ -99,7 +99,9 @@ def test_latent_nerf_blend_background_and_size_hold(representation):
     method = defaults("latent-nerf", representation).method
     assert (method.latent_opacity_gain, method.latent_background) == (2.0, "white")
     assert method.encoded_from == 0.0
-    assert method.size_hold == (representation == "tensorf")
+    assert method.size_hold == (representation in ("tensorf", "gaussians"))
+    # on Gaussians the latents at 4x their side: frog 0.582 -> 0.717, mean of six +0.075 (seed 0)
+    assert method.supersample == (4 if representation == "gaussians" else 1)
     assert method.hold == SizeHoldConfig(every=25, samples_per_view=8, ddim_steps=30,
                                          guidance=1.0, ratio=0.96, warmup=200)  # fmt: skip
 

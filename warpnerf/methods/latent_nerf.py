@@ -98,10 +98,15 @@ class LatentNeRFConfig:
     @staticmethod
     def tune(config):
         """Latent-NeRF's changes to a run's config: the size hold where the density is
-        separate from the colour (TensoRF)."""
-        if not getattr(config.representation, "separable_density", False):
-            return config
-        method = dataclasses.replace(config.method, size_hold=True)
+        separate from the colour (TensoRF, Gaussians), and on Gaussians the latents rendered
+        at 4x their side (their density control gains 16x the pixels; docs/results.md)."""
+        from warpnerf.representations import GaussianSplatsConfig
+
+        method = config.method
+        if getattr(config.representation, "separable_density", False):
+            method = dataclasses.replace(method, size_hold=True)
+        if isinstance(config.representation, GaussianSplatsConfig):
+            method = dataclasses.replace(method, supersample=4)
         return dataclasses.replace(config, method=method)
 
     def build(self, prior) -> LatentNeRF:
