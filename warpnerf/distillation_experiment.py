@@ -44,6 +44,8 @@ def default_variant(method: str) -> str:
 
 
 def _generation(plan: Plan, scene: str, method: str, variant: str, seed: int) -> RunSpec:
+    """The run of ``method`` at its defaults on the default representation, with ``variant``
+    (at its options' defaults) unless that is already the method's."""
     rep = representations.DEFAULT
     defaults = variant == default_variant(method)
     change = {} if defaults else {("distillation",): distillation.CONFIGS[variant]()}
